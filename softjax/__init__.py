@@ -1,0 +1,37 @@
+"""softjax: differentiable soft-robot FEM in JAX (Katzschmann et al. 2019, re-implemented).
+
+float64 is enabled on import (``jax_enable_x64``). OpenBLAS threads default to 1 (threaded
+OpenBLAS was 100-1000x slower on small shared VMs); override with OPENBLAS_NUM_THREADS.
+"""
+
+import os as _os
+
+_os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax as _jax  # noqa: E402
+
+_jax.config.update("jax_enable_x64", True)
+
+from .errors import (  # noqa: E402
+    ConvergenceError,
+    ElementInversionError,
+    FactorizationError,
+    MeshError,
+    RobotConfigError,
+    SoftjaxError,
+)
+from .robot import Actuator, Marker, Robot, load_robot  # noqa: E402
+from .mesh import MeshTet, load_mesh, enclosed_volume, locate_points, oriented_cavity_surface  # noqa: E402
+from .fem import FEModel, Material, lame, neo_hookean_density  # noqa: E402
+from .linalg import HAVE_CHOLMOD, Factorization, SparseSolver, factorize  # noqa: E402
+from .equilibrium import EquilibriumResult, equilibrium_function, solve_equilibrium  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ConvergenceError", "ElementInversionError", "FactorizationError", "MeshError", "RobotConfigError",
+    "SoftjaxError", "Actuator", "Marker", "Robot", "load_robot", "MeshTet", "load_mesh", "enclosed_volume",
+    "locate_points", "oriented_cavity_surface", "FEModel", "Material", "lame", "neo_hookean_density",
+    "HAVE_CHOLMOD", "Factorization", "SparseSolver", "factorize", "EquilibriumResult", "equilibrium_function",
+    "solve_equilibrium",
+]

@@ -1,0 +1,203 @@
+"""Command-line interface: ``softjax <command> ...`` (forms of shared/contracts.md).
+
+Errors: exit status 2 and a one-line message on stderr (no traceback unless --debug).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+_PRESSURE_UNITS = {"pa": 1.0, "kpa": 1e3, "mbar": 100.0, "bar": 1e5}
+
+
+def parse_pressure(text: str) -> tuple[str, float]:
+    """'cavity_1=30000' (Pa) or with an explicit unit: 'cavity_1=30kPa', '300mbar', '30000Pa'."""
+    from .errors import SoftjaxError
+
+    if "=" not in text:
+        raise SoftjaxError(f"--pressure expects NAME=VALUE (Pa), got {text!r}")
+    name, value = text.split("=", 1)
+    m = re.fullmatch(r"\s*([-+0-9.eE]+)\s*([A-Za-z]*)\s*", value)
+    if not m:
+        raise SoftjaxError(f"--pressure {name}: cannot parse value {value!r}")
+    unit = m.group(2).lower() or "pa"
+    if unit not in _PRESSURE_UNITS:
+        raise SoftjaxError(f"--pressure {name}: unknown unit {m.group(2)!r} (use Pa, kPa, mbar or bar)")
+    return name.strip(), float(m.group(1)) * _PRESSURE_UNITS[unit]
+
+
+def _load(args):
+    from .fem import FEModel
+    from .robot import load_robot
+
+    robot = load_robot(args.robot)
+    model = FEModel.from_robot(robot)
+    z = robot.pressure_vector(dict(parse_pressure(p) for p in (args.pressure or [])))
+    over = z > robot.max_pressures
+    if np.any(over):
+        names = [robot.actuators[i].name for i in np.where(over)[0]]
+        print(f"warning: pressures above max_pressure for {', '.join(names)}", file=sys.stderr)
+    if np.any(z < 0):
+        from .errors import SoftjaxError
+
+        raise SoftjaxError("negative cavity pressures are not allowed (vacuum is not modelled)")
+    g = (0.0, 0.0, 0.0) if args.no_gravity else robot.gravity
+    return robot, model, z, np.asarray(g)
+
+
+def _solve(args):
+    from .equilibrium import solve_equilibrium
+
+    robot, model, z, g = _load(args)
+    res = solve_equilibrium(model, None, z, g)
+    return robot, model, z, g, res
+
+
+def cmd_equilibrium(args):
+    from .fem import Material
+    from .io import write_vtu
+
+    robot, model, z, g, res = _solve(args)
+    markers = np.asarray(model.marker_positions(res.u))
+    vols = np.asarray(model.cavity_volumes(res.u))
+    out = {
+        "converged": bool(res.converged),
+        "iterations": int(res.iterations),
+        "residual": float(res.residual),
+        "markers": {n: markers[i].tolist() for i, n in enumerate(model.marker_names)},
+        "cavity_volumes": {n: float(vols[i]) for i, n in enumerate(model.cavity_names)},
+    }
+    if args.out:
+        write_vtu(args.out, model, res.u, Material(robot.young_modulus, robot.poisson_ratio, robot.density))
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"converged={out['converged']} iterations={out['iterations']} residual={out['residual']:.3g} "
+              f"({res.seconds:.2f} s)")
+        for n, p in out["markers"].items():
+            r = model.marker_rest[model.marker_names.index(n)]
+            print(f"  {n:6s} ({p[0]:+.5f}, {p[1]:+.5f}, {p[2]:+.5f}) m   moved {np.linalg.norm(np.subtract(p, r))*1e3:.2f} mm")
+        if args.out:
+            print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_linearize(args):
+    from .linearize import linearize
+
+    robot, model, z, g, res = _solve(args)
+    lin = linearize(model, res.u, z)
+    lin.save(args.out)
+    print(f"wrote {args.out}: n={lin.n} free DOFs, m={lin.H.shape[0]} inputs, p={lin.C.shape[0]} outputs",
+          file=sys.stderr)
+    return 0
+
+
+def cmd_modes(args):
+    from .linearize import linearize
+    from .modes import lowest_modes
+
+    robot, model, z, g, res = _solve(args)
+    lin = linearize(model, res.u, z)
+    f, _ = lowest_modes(lin.K, lin.M, args.n)
+    if args.json:
+        print(json.dumps({"frequencies_hz": [float(x) for x in f]}))
+    else:
+        for i, x in enumerate(f):
+            print(f"mode {i + 1:2d}: {x:10.4f} Hz")
+    return 0
+
+
+def cmd_mesh(args):
+    from . import meshing
+
+    out = Path(args.out)
+    summary = meshing.generate_arm_mesh(out, preset=args.preset, size=args.size)
+    toml = out.with_suffix(".toml")
+    meshing.write_robot_toml(toml, out.name)
+    print(json.dumps({k: v for k, v in summary.items()}, default=float, indent=1))
+    print(f"wrote {out} and {toml}", file=sys.stderr)
+    return 0
+
+
+def cmd_reproduce(args):
+    from .pipeline import reproduce
+
+    reproduce(mesh=args.mesh, out=Path(args.out))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="softjax", description=__doc__.splitlines()[0])
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def robot_args(sp):
+        sp.add_argument("robot", help="robot TOML")
+        sp.add_argument("--pressure", action="append", metavar="NAME=PA",
+                        help="cavity pressure in Pa (or with unit: 30kPa, 300mbar); repeatable")
+        sp.add_argument("--no-gravity", action="store_true")
+        sp.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+
+    s = sub.add_parser("equilibrium", help="static equilibrium q0 (JSON per contract with --json)")
+    robot_args(s)
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--out", help="write the deformed arm as VTU")
+    s.set_defaults(func=cmd_equilibrium)
+
+    s = sub.add_parser("linearize", help="export M, K, D, H, C at q0 (.mat or .npz)")
+    robot_args(s)
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=cmd_linearize)
+
+    s = sub.add_parser("modes", help="lowest natural frequencies at q0")
+    robot_args(s)
+    s.add_argument("-n", type=int, default=6)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_modes)
+
+    s = sub.add_parser("mesh", help="generate meshes (needs gmsh: pip install 'softjax[mesh]')")
+    msub = s.add_subparsers(dest="what", required=True)
+    a = msub.add_parser("arm", help="the 3-segment, 12-cavity ribbed arm")
+    a.add_argument("--preset", choices=["coarse", "paper"], default="coarse")
+    a.add_argument("--size", type=float, default=None, help="override the characteristic length (m)")
+    a.add_argument("--out", required=True, help="output .msh (a robot TOML is written beside it)")
+    a.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    a.set_defaults(func=cmd_mesh)
+
+    s = sub.add_parser("reproduce", help="the paper pipeline on the shipped arm, writing a report")
+    s.add_argument("--mesh", choices=["coarse", "paper"], default="coarse")
+    s.add_argument("--out", default="report")
+    s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    s.set_defaults(func=cmd_reproduce)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .errors import SoftjaxError
+
+    try:
+        return int(args.func(args) or 0)
+    except SoftjaxError as exc:
+        if args.debug:
+            raise
+        print(f"softjax {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except (OSError, KeyboardInterrupt) as exc:
+        if args.debug:
+            raise
+        print(f"softjax {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

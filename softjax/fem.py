@@ -1,0 +1,378 @@
+"""Neo-Hookean P1 tetrahedral FEM in JAX: energies, forces, stiffness, mass, cavity volumes.
+
+Paper eq. (1)-(2): M v' = P - F(q) + H(q)^T z. Here everything derives from one total potential
+on the free displacements u (node-major DOFs, fixed DOFs eliminated):
+
+    Pi(u) = sum_e V_e Psi(F_e)  -  f_g . u  -  sum_c z_c V_c(X + u)
+
+with Psi = mu/2 (I1 - 3) - mu ln J + lam/2 (ln J)^2 (compressible neo-Hookean), f_g the consistent
+gravity load, V_c the enclosed volume of cavity c. Hence F(q) - P - H^T z = grad Pi (``jax.grad``),
+H = dV/dq (``jax.jacrev``), K = Hess Pi (autodiff element Hessians, including the pressure-load
+stiffness -z_c d^2V_c/dq^2) assembled into a CSR pattern computed once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import MeshError
+from .mesh import MeshTet, locate_points, oriented_cavity_surface
+
+__all__ = ["Material", "lame", "neo_hookean_density", "FEModel"]
+
+
+class Material(NamedTuple):
+    """Material parameters (a pytree, differentiable): E in Pa, nu, density in kg/m^3."""
+
+    young_modulus: float
+    poisson_ratio: float
+    density: float
+
+
+def lame(E, nu):
+    """Lame parameters (mu, lambda) from Young's modulus and Poisson's ratio."""
+    mu = E / (2.0 * (1.0 + nu))
+    lam = E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+    return mu, lam
+
+
+def neo_hookean_density(F, mu, lam):
+    """Psi(F) = mu/2 (I1 - 3) - mu ln J + lam/2 (ln J)^2; +inf for J <= 0 (inverted)."""
+    J = jnp.linalg.det(F)
+    ok = J > 0
+    logJ = jnp.log(jnp.where(ok, J, 1.0))
+    I1 = jnp.sum(F * F)
+    psi = 0.5 * mu * (I1 - 3.0) - mu * logJ + 0.5 * lam * logJ**2
+    return jnp.where(ok, psi, jnp.inf)
+
+
+def _tet_energy(xe, dm_inv, vol, mu, lam):
+    """Energy of one tet; xe is the flat (12,) vector of its deformed node positions."""
+    x = xe.reshape(4, 3)
+    ds = (x[1:] - x[0]).T
+    return vol * neo_hookean_density(ds @ dm_inv, mu, lam)
+
+
+def _tri_volume(xt):
+    """Signed volume contribution (1/6) x_a . (x_b x x_c) of one oriented triangle, flat (9,) input."""
+    x = xt.reshape(3, 3)
+    return jnp.dot(x[0], jnp.cross(x[1], x[2])) / 6.0
+
+
+_tet_hessian = jax.vmap(jax.hessian(_tet_energy), in_axes=(0, 0, 0, None, None))
+_tri_hessian = jax.vmap(jax.hessian(_tri_volume))
+
+
+def _project_psd(h):
+    w, v = jnp.linalg.eigh(h)
+    return (v * jnp.maximum(w, 0.0)[..., None, :]) @ jnp.swapaxes(v, -1, -2)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SparsityPattern:
+    """CSR pattern of the free-free DOF couplings and the scatter maps from element blocks into it."""
+
+    n: int
+    indptr: np.ndarray
+    indices: np.ndarray
+    tet_scatter: np.ndarray  # (E*144,) position in data, or nnz for dropped (fixed) entries
+    tri_scatter: np.ndarray  # (T*81,)
+
+    @property
+    def nnz(self) -> int:
+        return int(self.indices.shape[0])
+
+    def matrix(self, data) -> sp.csr_matrix:
+        """scipy CSR matrix from values in this pattern."""
+        return sp.csr_matrix((np.asarray(data), self.indices, self.indptr), shape=(self.n, self.n))
+
+
+def _build_pattern(n, tet_free, tri_free) -> SparsityPattern:
+    def pairs(dofs):
+        k = dofs.shape[1]
+        r = np.repeat(dofs, k, axis=1).ravel()
+        c = np.tile(dofs, (1, k)).ravel()
+        return r, c
+
+    rt, ct = pairs(tet_free)
+    valid = (rt >= 0) & (ct >= 0)
+    keys = rt[valid].astype(np.int64) * n + ct[valid]
+    ukeys, inv = np.unique(keys, return_inverse=True)
+    nnz = len(ukeys)
+    tet_scatter = np.full(rt.shape[0], nnz, dtype=np.int64)
+    tet_scatter[valid] = inv.reshape(-1)
+    rows = ukeys // n
+    indices = (ukeys % n).astype(np.int64)
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.add.at(indptr, rows + 1, 1)
+    indptr = np.cumsum(indptr)
+    # triangles: every cavity triangle is a face of a tet, so its pairs are in the pattern
+    tri_scatter = np.zeros(0, dtype=np.int64)
+    if tri_free.size:
+        rr, cc = pairs(tri_free)
+        v = (rr >= 0) & (cc >= 0)
+        tkeys = rr.astype(np.int64) * n + cc
+        pos = np.searchsorted(ukeys, tkeys[v])
+        if np.any(pos >= nnz) or np.any(ukeys[np.minimum(pos, nnz - 1)] != tkeys[v]):
+            raise MeshError("cavity triangles couple DOFs that no tetrahedron couples")
+        tri_scatter = np.full(rr.shape[0], nnz, dtype=np.int64)
+        tri_scatter[v] = pos
+    return SparsityPattern(n, indptr, indices, tet_scatter, tri_scatter)
+
+
+class FEModel:
+    """Discretised soft body: static mesh data plus jit-compiled energy, force and matrix functions.
+
+    Build with :meth:`from_robot` or directly from a :class:`~softjax.mesh.MeshTet`. DOFs follow the
+    contract: node-major over all nodes, ``free_dofs`` ascending, matrices restricted to free DOFs.
+    All functions take ``(u, material, z, g)``: free displacements (n,), :class:`Material`,
+    cavity pressures (m,) in Pa, gravity vector (3,) in m/s^2.
+    """
+
+    def __init__(
+        self,
+        mesh: MeshTet,
+        *,
+        fixed_nodes=None,
+        cavities: dict[str, str] | None = None,
+        markers: dict[str, tuple] | None = None,
+        mass: str = "consistent",
+    ):
+        self.mesh = mesh
+        N = mesh.n_nodes
+        fixed_nodes = np.unique(np.asarray([] if fixed_nodes is None else fixed_nodes, dtype=np.int64))
+        fixed_mask = np.zeros(3 * N, bool)
+        for k in range(3):
+            fixed_mask[3 * fixed_nodes + k] = True
+        self.fixed_nodes = fixed_nodes
+        self.free_dofs = np.where(~fixed_mask)[0]
+        self.n = int(self.free_dofs.size)
+        dof_map = np.full(3 * N, -1, dtype=np.int64)
+        dof_map[self.free_dofs] = np.arange(self.n)
+        self.dof_map = dof_map
+        if mass not in ("consistent", "lumped"):
+            raise ValueError(f"mass must be 'consistent' or 'lumped', got {mass!r}")
+        self.mass_kind = mass
+
+        X = mesh.points
+        tets = mesh.tets
+        Dm = np.transpose(X[tets[:, 1:]] - X[tets[:, :1]], (0, 2, 1))
+        self.rest_volumes = np.linalg.det(Dm) / 6.0
+        self._dm_inv = np.linalg.inv(Dm)
+        tet_dofs = (3 * tets[:, :, None] + np.arange(3)[None, None, :]).reshape(-1, 12)
+        tet_free = dof_map[tet_dofs]
+
+        # cavities (normals computed, never trusted from the file)
+        self.cavity_names = list((cavities or {}).keys())
+        tris, owner = [], []
+        self.cavity_triangles = {}
+        for c, (name, group) in enumerate((cavities or {}).items()):
+            t = oriented_cavity_surface(mesh, group)
+            self.cavity_triangles[name] = t
+            tris.append(t)
+            owner.append(np.full(len(t), c))
+        self.m = len(self.cavity_names)
+        tri = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+        self._tri_owner = np.concatenate(owner) if owner else np.zeros(0, np.int64)
+        tri_dofs = (3 * tri[:, :, None] + np.arange(3)[None, None, :]).reshape(-1, 9)
+        tri_free = dof_map[tri_dofs] if len(tri) else np.zeros((0, 9), np.int64)
+        self.pattern = _build_pattern(self.n, tet_free, tri_free)
+
+        # markers: barycentric interpolation in the containing tet
+        self.marker_names = list((markers or {}).keys())
+        if markers:
+            pos = np.array([markers[k] for k in self.marker_names], dtype=np.float64)
+            self.marker_tets, self.marker_weights = locate_points(mesh, pos, self.marker_names)
+        else:
+            self.marker_tets = np.zeros(0, np.int64)
+            self.marker_weights = np.zeros((0, 4))
+        self.marker_rest = (
+            np.einsum("kj,kjd->kd", self.marker_weights, X[tets[self.marker_tets]]) if markers else np.zeros((0, 3))
+        )
+
+        # nodal volume shares (consistent gravity load of P1 elements: V_e/4 per node)
+        share = np.zeros(N)
+        np.add.at(share, tets.ravel(), np.repeat(self.rest_volumes / 4.0, 4))
+        self._node_volume = share
+
+        self._build_jax(X, tets, tri, tet_dofs, tri_dofs)
+
+    # ------------------------------------------------------------------ construction helpers
+    @classmethod
+    def from_robot(cls, robot, mesh: MeshTet | None = None) -> "FEModel":
+        """Model of a :class:`~softjax.robot.Robot`: loads the mesh, clamps ``fixed``, adds cavities and markers."""
+        from .mesh import load_mesh
+
+        if mesh is None:
+            mesh = load_mesh(robot.mesh_file, robot.mesh_units)
+        if robot.fixed is not None:
+            fixed = mesh.group_nodes(robot.fixed)
+        else:
+            fixed = None
+        for a in robot.actuators:
+            if a.surface not in mesh.triangles:
+                raise MeshError(
+                    f"{mesh.source}: actuator {a.name!r} names surface group {a.surface!r}, which is not in the "
+                    f"mesh (triangle groups: {', '.join(sorted(mesh.triangles)) or 'none'})"
+                )
+        model = cls(
+            mesh,
+            fixed_nodes=fixed,
+            cavities={a.name: a.surface for a in robot.actuators},
+            markers={m.name: m.position for m in robot.markers},
+            mass=robot.mass,
+        )
+        model.robot = robot
+        return model
+
+    def _build_jax(self, X, tets, tri, tet_dofs, tri_dofs):
+        n, m = self.n, self.m
+        X_full = jnp.asarray(X.reshape(-1))
+        free = jnp.asarray(self.free_dofs)
+        tet_dofs_j = jnp.asarray(tet_dofs)
+        tri_dofs_j = jnp.asarray(tri_dofs)
+        dm_inv = jnp.asarray(self._dm_inv)
+        vol = jnp.asarray(self.rest_volumes)
+        owner = jnp.asarray(self._tri_owner)
+        node_vol = jnp.asarray(self._node_volume)
+        tet_scatter = jnp.asarray(self.pattern.tet_scatter)
+        tri_scatter = jnp.asarray(self.pattern.tri_scatter)
+        nnz = self.pattern.nnz
+        has_tri = tri.shape[0] > 0
+        free_np = self.free_dofs
+
+        m4c = (np.ones((4, 4)) + np.eye(4)) / 20.0
+        m4l = np.eye(4) / 4.0
+        m_local = jnp.asarray(np.kron(m4c if self.mass_kind == "consistent" else m4l, np.eye(3)))
+
+        def positions_flat(u):
+            return X_full.at[free].add(u)
+
+        def internal_energy(u, material):
+            mu, lam = lame(material.young_modulus, material.poisson_ratio)
+            xe = positions_flat(u)[tet_dofs_j]
+            return jnp.sum(jax.vmap(_tet_energy, in_axes=(0, 0, 0, None, None))(xe, dm_inv, vol, mu, lam))
+
+        def gravity_force(material, g):
+            f = (material.density * node_vol[:, None] * jnp.asarray(g)[None, :]).reshape(-1)
+            return f[free]
+
+        def cavity_volumes(u):
+            if not has_tri:
+                return jnp.zeros((0,))
+            xt = positions_flat(u)[tri_dofs_j]
+            v = jax.vmap(_tri_volume)(xt)
+            return jax.ops.segment_sum(v, owner, num_segments=m)
+
+        def energy(u, material, z, g):
+            e = internal_energy(u, material) - jnp.dot(gravity_force(material, g), u)
+            if has_tri:
+                e = e - jnp.dot(jnp.asarray(z), cavity_volumes(u))
+            return e
+
+        def element_jacobians(u):
+            x = positions_flat(u)[tet_dofs_j].reshape(-1, 4, 3)
+            ds = jnp.swapaxes(x[:, 1:] - x[:, :1], 1, 2)
+            return jnp.linalg.det(ds @ dm_inv)
+
+        def _hess_values(u, material, z, project):
+            mu, lam = lame(material.young_modulus, material.poisson_ratio)
+            xe = positions_flat(u)[tet_dofs_j]
+            he = _tet_hessian(xe, dm_inv, vol, mu, lam)
+            if project:
+                he = _project_psd(he)
+            vals = [he.reshape(-1)]
+            idx = [tet_scatter]
+            if has_tri:
+                xt = positions_flat(u)[tri_dofs_j]
+                ht = -jnp.asarray(z)[owner][:, None, None] * _tri_hessian(xt)
+                if project:
+                    ht = _project_psd(ht)
+                vals.append(ht.reshape(-1))
+                idx.append(tri_scatter)
+            data = jax.ops.segment_sum(jnp.concatenate(vals), jnp.concatenate(idx), num_segments=nnz + 1)
+            return data[:nnz]
+
+        def tangent_values(u, material, z):
+            return _hess_values(u, material, z, False)
+
+        def projected_tangent_values(u, material, z):
+            return _hess_values(u, material, z, True)
+
+        def mass_values(density):
+            vals = density * vol[:, None, None] * m_local[None]
+            data = jax.ops.segment_sum(vals.reshape(-1), tet_scatter, num_segments=nnz + 1)
+            return data[:nnz]
+
+        def residual(u, material, z, g):
+            return jax.grad(energy)(u, material, z, g)
+
+        def actuation_matrix(u):
+            if not has_tri:
+                return jnp.zeros((0, n))
+            return jax.jacrev(cavity_volumes)(u)
+
+        mt = jnp.asarray(tets[self.marker_tets]) if len(self.marker_tets) else jnp.zeros((0, 4), jnp.int64)
+        mw = jnp.asarray(self.marker_weights)
+
+        def marker_positions(u):
+            x = positions_flat(u).reshape(-1, 3)
+            return jnp.einsum("kj,kjd->kd", mw, x[mt])
+
+        def full_displacement(u):
+            return jnp.zeros(X_full.shape[0]).at[free].set(u).reshape(-1, 3)
+
+        self.positions_flat = jax.jit(positions_flat)
+        self.internal_energy = jax.jit(internal_energy)
+        self.energy = jax.jit(energy)
+        self.residual = jax.jit(residual)
+        self.gravity_force = jax.jit(gravity_force)
+        self.cavity_volumes = jax.jit(cavity_volumes)
+        self.actuation_matrix = jax.jit(actuation_matrix)
+        self.tangent_values = jax.jit(tangent_values)
+        self.projected_tangent_values = jax.jit(projected_tangent_values)
+        self.mass_values = jax.jit(mass_values)
+        self.element_jacobians = jax.jit(element_jacobians)
+        self.marker_positions = jax.jit(marker_positions)
+        self.full_displacement = jax.jit(full_displacement)
+        self._free_np = free_np
+
+    # ------------------------------------------------------------------ convenience (host side)
+    def zero(self) -> jnp.ndarray:
+        return jnp.zeros(self.n)
+
+    def stiffness(self, u, material, z=None) -> sp.csr_matrix:
+        """K = Hess Pi at u (material + pressure-load stiffness), scipy CSR, free DOFs."""
+        z = jnp.zeros(self.m) if z is None else jnp.asarray(z, dtype=jnp.float64)
+        return self.pattern.matrix(self.tangent_values(jnp.asarray(u), material, z))
+
+    def mass_matrix(self, density) -> sp.csr_matrix:
+        """Consistent (or lumped, row-sum) mass matrix, scipy CSR, free DOFs."""
+        return self.pattern.matrix(self.mass_values(jnp.asarray(density, dtype=jnp.float64)))
+
+    def H(self, u) -> np.ndarray:
+        """Actuation matrix H = dV/dq (m x n); nodal actuator force = H.T @ z."""
+        return np.asarray(self.actuation_matrix(jnp.asarray(u)))
+
+    def deformed_points(self, u) -> np.ndarray:
+        """(N, 3) deformed node positions."""
+        return np.asarray(self.positions_flat(jnp.asarray(u))).reshape(-1, 3)
+
+    def total_mass(self, density) -> float:
+        return float(density * self.rest_volumes.sum())
+
+    def summary(self) -> dict:
+        return {
+            "nodes": self.mesh.n_nodes,
+            "tets": self.mesh.n_tets,
+            "free_dofs": self.n,
+            "actuators": self.m,
+            "markers": len(self.marker_names),
+            "nnz": self.pattern.nnz,
+        }

@@ -1,0 +1,106 @@
+"""Sparse direct factorizations: CHOLMOD (scikit-sparse) when available, SuperLU otherwise.
+
+``SparseSolver`` keeps CHOLMOD's symbolic analysis for a fixed sparsity pattern and refactors
+numerically (``Factor.cholesky``), so repeated Newton steps pay only the numeric factorization.
+If the matrix is not positive definite (indefinite tangent under large deformation), LL^T fails
+and the solver falls back to LU (SuperLU) and reports ``method == "superlu"``.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .errors import FactorizationError
+
+__all__ = ["HAVE_CHOLMOD", "Factorization", "SparseSolver", "factorize"]
+
+try:  # pragma: no cover - depends on the machine
+    from sksparse import cholmod as _cholmod
+
+    HAVE_CHOLMOD = True
+except Exception:  # ImportError or a broken shared library
+    _cholmod = None
+    HAVE_CHOLMOD = False
+
+
+class NotPositiveDefinite(FactorizationError):
+    """Cholesky failed: the matrix is not (numerically) positive definite."""
+
+
+class Factorization:
+    """A factorized sparse matrix: ``solve(b)`` for vectors or (n, k) blocks."""
+
+    def __init__(self, method: str, solve, n: int, logdet=None):
+        self.method = method
+        self._solve = solve
+        self.n = n
+        self._logdet = logdet
+
+    def solve(self, b):
+        b = np.asarray(b, dtype=np.float64)
+        x = self._solve(b)
+        return np.asarray(x).reshape(b.shape)
+
+    __call__ = solve
+
+    def as_operator(self) -> spla.LinearOperator:
+        return spla.LinearOperator((self.n, self.n), matvec=self.solve, matmat=self.solve, dtype=np.float64)
+
+
+def _superlu(A: sp.spmatrix) -> Factorization:
+    try:
+        lu = spla.splu(sp.csc_matrix(A), permc_spec="COLAMD")
+    except RuntimeError as exc:
+        raise FactorizationError(f"SuperLU failed: {exc} (singular matrix: missing boundary conditions?)") from None
+    return Factorization("superlu", lu.solve, A.shape[0])
+
+
+class SparseSolver:
+    """Factorizes matrices sharing one sparsity pattern; reuses CHOLMOD's symbolic analysis.
+
+    ``method``: "auto" (CHOLMOD if installed, else SuperLU), "cholmod", or "superlu".
+    ``positive_definite``: if True, LL^T failure raises :class:`NotPositiveDefinite` instead of
+    falling back to LU (Newton uses this to detect indefinite tangents).
+    """
+
+    def __init__(self, method: str = "auto"):
+        if method == "auto":
+            method = "cholmod" if HAVE_CHOLMOD else "superlu"
+        if method == "cholmod" and not HAVE_CHOLMOD:
+            raise FactorizationError(
+                "CHOLMOD requested but scikit-sparse is not installed (pip install 'softjax[cholmod]', "
+                "needs libsuitesparse-dev)"
+            )
+        if method not in ("cholmod", "superlu"):
+            raise ValueError(f"unknown factorization method {method!r}")
+        self.method = method
+        self._symbolic = None
+        self._pattern_key = None
+
+    def factorize(self, A: sp.spmatrix, *, positive_definite: bool = False) -> Factorization:
+        A = sp.csc_matrix(A)
+        n = A.shape[0]
+        if self.method == "superlu":
+            return _superlu(A)
+        key = (A.shape, A.nnz, hash(A.indices[: min(A.nnz, 4096)].tobytes()))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", getattr(_cholmod, "CholmodWarning", Warning))
+            try:
+                if self._symbolic is None or key != self._pattern_key:
+                    self._symbolic = _cholmod.analyze(A, mode="supernodal")
+                    self._pattern_key = key
+                f = self._symbolic.cholesky(A)
+                return Factorization("cholmod", f.solve_A, n, logdet=f.logdet)
+            except (_cholmod.CholmodNotPositiveDefiniteError, _cholmod.CholmodError, Warning) as exc:
+                if positive_definite:
+                    raise NotPositiveDefinite(f"CHOLMOD LL^T failed: {exc}") from None
+        return _superlu(A)
+
+
+def factorize(A: sp.spmatrix, method: str = "auto") -> Factorization:
+    """One-off factorization (Cholesky if possible, LU fallback)."""
+    return SparseSolver(method).factorize(A)

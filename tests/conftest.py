@@ -1,0 +1,71 @@
+"""Shared fixtures. softjax enables x64 on import; tests also use strict dtype promotion."""
+
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import softjax as sj
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+ROOT = Path(__file__).resolve().parents[1]
+MESHES = ROOT / "meshes"
+
+
+def box_mesh(nx=11, ny=3, nz=3, size=(0.1, 0.01, 0.01)) -> sj.MeshTet:
+    """Structured tet mesh of a box (scikit-fem's init_tensor), positively oriented."""
+    skfem = pytest.importorskip("skfem")
+    m = skfem.MeshTet.init_tensor(
+        np.linspace(0, size[0], nx), np.linspace(0, size[1], ny), np.linspace(0, size[2], nz)
+    )
+    pts, tets = m.p.T.copy(), m.t.T.copy()
+    neg = sj.mesh.signed_volumes(pts, tets) < 0
+    tets[neg] = tets[neg][:, [0, 2, 1, 3]]
+    return sj.MeshTet(pts, tets, source="box")
+
+
+def hollow_cube(n=4, h=0.01) -> sj.MeshTet:
+    """Cube of n^3 cells with the central 2x2x2 (n=4) block of cells removed: one closed cavity 'cavity'."""
+    skfem = pytest.importorskip("skfem")
+    xs = np.linspace(0, n * h, n + 1)
+    m = skfem.MeshTet.init_tensor(xs, xs, xs)
+    pts, tets = m.p.T.copy(), m.t.T.copy()
+    c = pts[tets].mean(axis=1)
+    lo, hi = h * (n // 2 - 1), h * (n // 2 + 1)
+    inside = np.all((c > lo) & (c < hi), axis=1)
+    tets = tets[~inside]
+    neg = sj.mesh.signed_volumes(pts, tets) < 0
+    tets[neg] = tets[neg][:, [0, 2, 1, 3]]
+    used = np.unique(tets)
+    remap = -np.ones(len(pts), int)
+    remap[used] = np.arange(len(used))
+    pts, tets = pts[used], remap[tets]
+    tmp = sj.MeshTet(pts, tets)
+    faces = tmp.boundary_faces()
+    fc = pts[faces].mean(axis=1)
+    on_cavity = np.all((fc > lo - 1e-12) & (fc < hi + 1e-12), axis=1)
+    # reverse orientation on purpose: the loader must not trust it
+    tri = faces[on_cavity][:, ::-1]
+    bottom = faces[np.abs(fc[:, 2]) < 1e-12]
+    return sj.MeshTet(pts, tets, triangles={"cavity": tri, "bottom": bottom}, source="hollow_cube")
+
+
+@pytest.fixture(scope="session")
+def arm_robot():
+    path = MESHES / "arm_coarse.toml"
+    if not path.exists():
+        pytest.skip("meshes/arm_coarse.toml not generated")
+    return sj.load_robot(path)
+
+
+@pytest.fixture(scope="session")
+def arm_model(arm_robot):
+    return sj.FEModel.from_robot(arm_robot)
+
+
+@pytest.fixture(scope="session")
+def arm_gravity(arm_model):
+    return sj.solve_equilibrium(arm_model)
