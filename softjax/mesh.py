@@ -220,6 +220,20 @@ def load_mesh(path: str | Path, units: str = "m", *, validate: bool = True) -> M
                 triangles.setdefault(name, []).append(np.asarray(block.data, dtype=np.int64)[idx])
             elif block.type == "tetra":
                 tet_groups.setdefault(name, []).append(idx + tet_offsets[bi])
+    # gmsh files: physical tags in cell_data + names in field_data (meshio does not always build cell_sets)
+    phys = (m.cell_data or {}).get("gmsh:physical")
+    if phys is not None and m.field_data:
+        for name, (tag, dim) in ((k, tuple(np.asarray(v).ravel()[:2])) for k, v in m.field_data.items()):
+            if name in triangles or name in tet_groups:
+                continue
+            for bi, block in enumerate(m.cells):
+                sel = np.where(np.asarray(phys[bi]) == tag)[0]
+                if not len(sel):
+                    continue
+                if block.type == "triangle" and dim == 2:
+                    triangles.setdefault(name, []).append(np.asarray(block.data, dtype=np.int64)[sel])
+                elif block.type == "tetra" and dim == 3:
+                    tet_groups.setdefault(name, []).append(sel + tet_offsets[bi])
     triangles = {k: np.concatenate(v) for k, v in triangles.items()}
     tet_groups = {k: np.concatenate(v) for k, v in tet_groups.items()}
 

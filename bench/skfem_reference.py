@@ -1,0 +1,77 @@
+"""Independent reference: compressible neo-Hookean cantilever solved with scikit-fem (hand-written forms).
+
+Psi = mu/2 (I1 - 3) - mu ln J + lam/2 (ln J)^2,  P = mu (F - F^-T) + lam ln J F^-T,
+dP[dF] = mu dF + (mu - lam ln J) F^-T dF^T F^-T + lam tr(F^-1 dF) F^-T.
+Used by tests (small mesh) and bench/bench_core.py (12k tets, side by side with softjax).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse.linalg as spla
+
+
+def solve_cantilever_skfem(points, tets, fixed_nodes, E, nu, rho, g, *, load_steps=10, rtol=1e-10, max_iter=30):
+    """Returns (u (N,3), newton iterations, seconds). Same convergence test as softjax: ||r|| <= rtol ||f_ext||."""
+    import skfem
+    from skfem.helpers import ddot, dot, grad
+
+    t0 = time.perf_counter()
+    mesh = skfem.MeshTet(np.asarray(points).T, np.asarray(tets).T)
+    basis = skfem.Basis(mesh, skfem.ElementVector(skfem.ElementTetP1()), intorder=1)
+    mu = E / (2 * (1 + nu))
+    lam = E * nu / ((1 + nu) * (1 - 2 * nu))
+    I = np.eye(3)[:, :, None, None]
+
+    def kin(w):
+        F = I + grad(w["prev"])
+        Fm = np.moveaxis(F, (0, 1), (-2, -1))
+        Finv = np.moveaxis(np.linalg.inv(Fm), (-2, -1), (0, 1))
+        J = np.linalg.det(Fm)
+        FinvT = np.einsum("ij...->ji...", Finv)
+        return F, Finv, FinvT, J
+
+    @skfem.LinearForm
+    def internal(v, w):
+        F, Finv, FinvT, J = kin(w)
+        P = mu * (F - FinvT) + lam * np.log(J) * FinvT
+        return ddot(P, grad(v))
+
+    gvec = np.asarray(g, dtype=float)[:, None, None]
+
+    @skfem.LinearForm
+    def weight(v, w):
+        return rho * dot(gvec * np.ones_like(v[0]), v)
+
+    @skfem.BilinearForm
+    def tangent(du, v, w):
+        F, Finv, FinvT, J = kin(w)
+        dF = grad(du)
+        dFT = np.einsum("ij...->ji...", dF)
+        t1 = np.einsum("ik...,kl...,lj...->ij...", FinvT, dFT, FinvT)
+        tr = np.einsum("ik...,ki...->...", Finv, dF)
+        dP = mu * dF + (mu - lam * np.log(J)) * t1 + lam * tr * FinvT
+        return ddot(dP, grad(v))
+
+    fixed = basis.nodal_dofs[:, np.asarray(fixed_nodes)].ravel()
+    free = np.setdiff1d(np.arange(basis.N), fixed)
+    u = np.zeros(basis.N)
+    fg = skfem.asm(weight, basis)
+    its = 0
+    for step in range(1, load_steps + 1):
+        lf = step / load_steps
+        for _ in range(max_iter):
+            prev = basis.interpolate(u)
+            r = skfem.asm(internal, basis, prev=prev) - lf * fg
+            if np.linalg.norm(r[free]) <= rtol * np.linalg.norm(lf * fg[free]):
+                break
+            K = skfem.asm(tangent, basis, prev=prev)
+            du = spla.spsolve(K[free][:, free].tocsc(), -r[free])
+            u[free] += du
+            its += 1
+        else:
+            raise RuntimeError("scikit-fem reference Newton did not converge")
+    U = u[basis.nodal_dofs.T]  # (N, 3)
+    return U, its, time.perf_counter() - t0
