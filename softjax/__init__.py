@@ -25,6 +25,9 @@ from .mesh import MeshTet, load_mesh, enclosed_volume, locate_points, oriented_c
 from .fem import FEModel, Material, lame, neo_hookean_density  # noqa: E402
 from .linalg import HAVE_CHOLMOD, Factorization, SparseSolver, factorize  # noqa: E402
 from .equilibrium import EquilibriumResult, equilibrium_function, solve_equilibrium  # noqa: E402
+from .linearize import Linearization, linearize, load_linearization, marker_matrix, save_linearization  # noqa: E402
+from .modes import lowest_modes, modal_damping_ratios  # noqa: E402
+from .io import element_stress, write_vtu  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -33,5 +36,6 @@ __all__ = [
     "SoftjaxError", "Actuator", "Marker", "Robot", "load_robot", "MeshTet", "load_mesh", "enclosed_volume",
     "locate_points", "oriented_cavity_surface", "FEModel", "Material", "lame", "neo_hookean_density",
     "HAVE_CHOLMOD", "Factorization", "SparseSolver", "factorize", "EquilibriumResult", "equilibrium_function",
-    "solve_equilibrium",
+    "solve_equilibrium", "Linearization", "linearize", "load_linearization", "marker_matrix",
+    "save_linearization", "lowest_modes", "modal_damping_ratios", "element_stress", "write_vtu",
 ]
