@@ -31,7 +31,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,7 @@ __all__ = [
     "ArmGeometry",
     "ARM",
     "PRESETS",
+    "SHIPPED_GMSH_VERSION",
     "generate_arm_mesh",
     "marker_positions",
     "write_robot_toml",
@@ -84,6 +85,13 @@ class ArmGeometry:
     def stack_height(self) -> float:
         """Height of one rib stack (= one cavity)."""
         return self.rib_count * self.rib_height + (self.rib_count - 1) * self.rib_gap
+
+    @property
+    def cavity_volume(self) -> float:
+        """Exact (CAD) volume of one cavity: ribs + channel pieces in the gaps."""
+        rib = math.radians(self.rib_angle_deg) / 2 * (self.rib_r_outer**2 - self.rib_r_inner**2) * self.rib_height
+        gap = math.pi * self.channel_radius**2 * self.rib_gap
+        return self.rib_count * rib + (self.rib_count - 1) * gap
 
     @property
     def n_cavities(self) -> int:
@@ -148,14 +156,37 @@ def marker_positions(geometry: ArmGeometry = ARM) -> dict[str, tuple[float, floa
 # mesh presets
 # --------------------------------------------------------------------------
 
-# size_max: Mesh.MeshSizeMax (m); circle_points: Mesh.MinimumCirclePoints;
-# algorithm_2d: Mesh.Algorithm; netgen: Mesh.OptimizeNetgen.
+# Mesh presets.
+#
+# The element size is a radial ramp (gmsh MathEval background field)
+#     h(r) = size_core + (size_wall - size_core) * r / R,
+# i.e. ``size_wall`` on the outer surface, where the 2 mm wall between the
+# ribs and the skin needs the smallest elements, and up to ``size_core`` on
+# the axis. The side faces of every rib (outer / inner arc faces and the two
+# radial end faces) are meshed transfinitely (structured, no interior nodes)
+# with ``arc_outer`` / ``arc_inner`` / ``radial`` / ``vertical`` segments on
+# their edges: unstructured triangulations of those thin curved faces
+# produced flat boundary slivers (radius ratio ~0.03). ``algorithm_2d`` is
+# gmsh's Mesh.Algorithm (1 = MeshAdapt gave the best count/quality trade-off),
+# ``netgen`` Mesh.OptimizeNetgen.
+#
+# The full 192-rib geometry has ~1,300 boundary faces; about 33k tets is the
+# least that keeps the radius ratio above ~0.05 (coarser settings produce
+# slivers or fail boundary recovery), so "coarse" is far above the 3k-8k that
+# was hoped for. "paper" reproduces the paper's mesh size (45,116 tets /
+# 11,810 nodes).
 PRESETS: dict[str, dict] = {
-    "coarse": dict(size_max=0.010, size_min=0.0, circle_points=3, algorithm_2d=6, netgen=1),
-    "paper": dict(size_max=0.0075, size_min=0.0, circle_points=4, algorithm_2d=6, netgen=1),
+    "coarse": dict(size_core=0.04, size_wall=0.008, arc_outer=3, arc_inner=1, radial=2,
+                   vertical=1, circle_points=3, algorithm_2d=1, netgen=1),
+    "paper": dict(size_core=0.04, size_wall=0.007, arc_outer=4, arc_inner=1, radial=3,
+                  vertical=1, circle_points=3, algorithm_2d=1, netgen=1),
 }
 
 RANDOM_SEED = 1234
+
+#: gmsh version that produced the shipped ``meshes/arm_*.msh`` (byte-identical
+#: regeneration is only guaranteed with the same gmsh build).
+SHIPPED_GMSH_VERSION = "4.15.2"
 
 
 def _set_options(gmsh, settings: dict, verbose: bool) -> None:
@@ -172,15 +203,15 @@ def _set_options(gmsh, settings: dict, verbose: bool) -> None:
     so("Mesh.RandomFactor3D", 1e-12)  # gmsh default, set explicitly
     so("Mesh.Algorithm", settings["algorithm_2d"])
     so("Mesh.Algorithm3D", 1)  # Delaunay (not HXT)
-    # sizing
-    so("Mesh.MeshSizeMax", settings["size_max"])
-    so("Mesh.MeshSizeMin", settings["size_min"])
+    # sizing (the radial background field is added in _add_mesh_constraints)
+    so("Mesh.MeshSizeMax", max(settings["size_core"], settings["size_wall"]))
+    so("Mesh.MeshSizeMin", 0.0)
     so("Mesh.MeshSizeFactor", 1.0)
     so("Mesh.MeshSizeFromPoints", 1)
     so("Mesh.MeshSizeFromCurvature", 0)
     so("Mesh.MeshSizeExtendFromBoundary", 1)
     so("Mesh.MinimumCirclePoints", settings["circle_points"])
-    so("Mesh.MinimumCurvePoints", 3)
+    so("Mesh.MinimumCurvePoints", 2)
     # optimisation
     so("Mesh.Optimize", 1)
     so("Mesh.OptimizeNetgen", settings["netgen"])
@@ -192,6 +223,47 @@ def _set_options(gmsh, settings: dict, verbose: bool) -> None:
     so("Mesh.Binary", 0)
     so("Mesh.SaveAll", 0)
     so("Mesh.SaveParametric", 0)
+
+
+def _add_mesh_constraints(gmsh, g: ArmGeometry, info: dict, settings: dict) -> int:
+    """Radial size field + transfinite rib side faces; returns #transfinite faces."""
+    mesh = gmsh.model.mesh
+    sc, sw = float(settings["size_core"]), float(settings["size_wall"])
+    f = mesh.field.add("MathEval")
+    mesh.field.setString(f, "F", f"{sc!r} + ({sw!r} - {sc!r}) * Sqrt(x*x + y*y) / {g.radius!r}")
+    mesh.field.setAsBackgroundMesh(f)
+
+    surfs = [s for n in sorted(info["cavities"]) for s in sorted(info["cavities"][n])]
+    curves = sorted({abs(c) for _, c in gmsh.model.getBoundary(
+        [(2, s) for s in surfs], combined=False, oriented=False)})
+    tol = 1e-7
+    segments = {"vertical": settings["vertical"], "radial": settings["radial"],
+                "arc_outer": settings["arc_outer"], "arc_inner": settings["arc_inner"]}
+    kind = {}
+    for c in curves:
+        lo, hi = gmsh.model.getParametrizationBounds(1, c)
+        p = np.asarray(gmsh.model.getValue(1, c, list(np.linspace(lo[0], hi[0], 5)))).reshape(-1, 3)
+        r = np.hypot(p[:, 0], p[:, 1])
+        ctype = gmsh.model.getType(1, c)
+        k = "other"
+        if np.ptp(r) < tol and ctype == "Line" and np.ptp(p[:, 2]) > tol:
+            k = "vertical"  # rib edges (and channel seams): constant radius, along z
+        elif ctype == "Line" and np.ptp(p[:, 2]) < tol:
+            k = "radial"
+        elif ctype == "Circle" and np.ptp(r) < tol and abs(r[0] - g.rib_r_outer) < tol:
+            k = "arc_outer"
+        elif ctype == "Circle" and np.ptp(r) < tol and abs(r[0] - g.rib_r_inner) < tol:
+            k = "arc_inner"
+        kind[c] = k
+        if k != "other":
+            mesh.setTransfiniteCurve(c, int(segments[k]) + 1)
+    n_tf = 0
+    for s in surfs:
+        cs = [abs(c) for _, c in gmsh.model.getBoundary([(2, s)], combined=False, oriented=False)]
+        if len(cs) == 4 and all(kind[c] != "other" for c in cs) and any(kind[c] == "vertical" for c in cs):
+            mesh.setTransfiniteSurface(s)
+            n_tf += 1
+    return n_tf
 
 
 def _build_arm(gmsh, g: ArmGeometry) -> dict:
@@ -406,14 +478,15 @@ def generate_arm_mesh(
 
     Physical groups: ``base`` (top face z = 0, triangles), ``cavity_1`` ..
     ``cavity_12`` (closed cavity surfaces, triangles), ``body`` (tets). The
-    four marker points are mesh nodes. ``size`` overrides the preset's
-    ``Mesh.MeshSizeMax``. The output is deterministic (single-threaded,
+    four marker points are mesh nodes. ``size`` (m) overrides the preset's
+    element size on the outer surface (``size_wall``, see :data:`PRESETS`). The output is deterministic (single-threaded,
     fixed seed): rerunning with the same arguments and gmsh version gives a
     byte-identical file.
 
     Returns a summary dict: ``n_nodes``, ``n_tets``, ``n_triangles``,
     ``quality`` (see :func:`tet_quality`), ``cavity_volumes`` (m^3, list in
-    cavity order), ``body_volume``, ``markers``, ``sha256``, ``seconds``,
+    cavity order, from the cavity triangles), ``cavity_volume_exact`` (CAD
+    value), ``body_volume``, ``markers``, ``sha256``, ``seconds``,
     ``gmsh_version``, ``settings``.
     """
     import gmsh
@@ -423,7 +496,8 @@ def generate_arm_mesh(
     geometry.validate()
     settings = dict(PRESETS[preset])
     if size is not None:
-        settings["size_max"] = float(size)
+        settings["size_wall"] = float(size)
+        settings["size_core"] = max(settings["size_core"], float(size))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
 
@@ -436,6 +510,7 @@ def generate_arm_mesh(
         gmsh.model.add(model_name)
         _set_options(gmsh, settings, verbose)
         info = _build_arm(gmsh, geometry)
+        _add_mesh_constraints(gmsh, geometry, info, settings)
         vol = info["volume"]
         g = gmsh.model
         g.addPhysicalGroup(2, [info["top"]], 1, name="base")
@@ -471,6 +546,8 @@ def generate_arm_mesh(
         st, _, sn = g.mesh.getElements(2, info["top"])
         n_tri += sum(len(x) // 3 for ty, x in zip(st, sn) if ty == 2)
         quality = tet_quality(pts, tets)
+        if quality["volume_min"] <= 0.0:
+            raise RuntimeError(f"mesh has degenerate/inverted tets: {quality}")
         p0, p1, p2, p3 = (pts[tets[:, i]] for i in range(4))
         body_volume = float(np.einsum("ij,ij->i", p1 - p0, np.cross(p2 - p0, p3 - p0)).sum() / 6.0)
         markers = {}
@@ -491,6 +568,7 @@ def generate_arm_mesh(
         "n_triangles": int(n_tri),
         "quality": quality,
         "cavity_volumes": cav_vols,
+        "cavity_volume_exact": geometry.cavity_volume,
         "body_volume": body_volume,
         "markers": markers,
         "sha256": _sha256(path),
@@ -595,13 +673,15 @@ def main(argv=None) -> int:
         write_robot_toml(out.with_suffix(".toml"), out.name)
     q = s["quality"]
     v = np.asarray(s["cavity_volumes"])
+    ve = s["cavity_volume_exact"]
     print(f"wrote {out}: {s['n_nodes']} nodes, {s['n_tets']} tets, {s['n_triangles']} triangles "
           f"in {s['seconds']:.1f} s (gmsh {s['gmsh_version']})")
     print(f"  radius ratio min {q['radius_ratio_min']:.3f} mean {q['radius_ratio_mean']:.3f}, "
           f"dihedral {q['dihedral_min_deg']:.2f}..{q['dihedral_max_deg']:.2f} deg, "
           f"{q['n_radius_ratio_below_0.1']} tets with radius ratio < 0.1")
     print(f"  cavity volumes {v.min():.4e}..{v.max():.4e} m^3 "
-          f"(spread {(v.max() - v.min()) / v.mean() * 100:.2f} %), body {s['body_volume']:.4e} m^3")
+          f"(spread {(v.max() - v.min()) / v.mean() * 100:.2f} %, exact {ve:.4e}), "
+          f"body {s['body_volume']:.4e} m^3")
     print(f"  sha256 {s['sha256']}")
     return 0
 

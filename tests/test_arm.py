@@ -1,0 +1,89 @@
+"""The shipped arm (arm_coarse): equilibria, bending directions, CLI outputs of the contract."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import softjax as sj
+from softjax.cli import main
+
+
+def test_arm_model_structure(arm_robot, arm_model):
+    assert arm_model.m == 12 and arm_model.marker_names == ["m1", "m2", "m3", "tip"]
+    assert len(arm_model.free_dofs) == arm_model.n and np.all(np.diff(arm_model.free_dofs) > 0)
+    v = np.asarray(arm_model.cavity_volumes(arm_model.zero()))
+    assert np.all(v > 0)
+    assert v.max() / v.min() < 1.05  # 12 identical cavities up to meshing
+    # base clamped: nodes at z = 0 are fixed
+    fixed = arm_model.fixed_nodes
+    assert np.all(np.abs(arm_model.mesh.points[fixed, 2]) < 1e-9)
+
+
+def test_arm_gravity_equilibrium(arm_robot, arm_model, arm_gravity):
+    eq = arm_gravity
+    assert eq.converged and eq.residual <= 1e-9
+    tip0 = arm_model.marker_rest[-1]
+    tip = np.asarray(arm_model.marker_positions(eq.u))[-1]
+    sag = tip0[2] - tip[2]
+    assert 1e-4 < sag < 2e-2  # hangs: stretches by 0.1 to 20 mm
+    # symmetric arm hanging straight: negligible lateral motion
+    assert np.linalg.norm(tip[:2] - tip0[:2]) < 0.05 * sag + 1e-4
+    # total reaction = weight
+    r = arm_model.gravity_force(sj.Material(arm_robot.young_modulus, arm_robot.poisson_ratio, arm_robot.density),
+                                jnp.asarray(arm_robot.gravity))
+    W = arm_model.total_mass(arm_robot.density) * 9.81
+    assert float(-np.asarray(r).reshape(-1, 3)[:, 2].sum()) <= W + 1e-12
+
+
+@pytest.mark.parametrize("cavity", [1, 6, 11])
+def test_single_cavity_bends_away(arm_robot, arm_model, arm_gravity, cavity):
+    i = cavity - 1
+    z = np.zeros(12)
+    z[i] = arm_robot.actuators[i].max_pressure
+    eq = sj.solve_equilibrium(arm_model, None, z, u0=arm_gravity.u)
+    assert eq.converged
+    d = np.asarray(arm_model.marker_positions(eq.u) - arm_model.marker_positions(arm_gravity.u))[-1]
+    c = arm_model.mesh.points[np.unique(arm_model.cavity_triangles[f"cavity_{cavity}"])].mean(axis=0)
+    away = -c[:2] / np.linalg.norm(c[:2])
+    assert np.linalg.norm(d[:2]) > 2e-3  # at least 2 mm at the tip
+    assert np.dot(d[:2], away) / np.linalg.norm(d[:2]) > 0.95
+    assert float(arm_model.cavity_volumes(eq.u)[i]) > float(arm_model.cavity_volumes(arm_gravity.u)[i])
+
+
+def test_tip_gradient_wrt_pressure_matches_fd(arm_robot, arm_model, arm_gravity):
+    u0 = sj.equilibrium_function(arm_model)
+    mat = sj.Material(arm_robot.young_modulus, arm_robot.poisson_ratio, arm_robot.density)
+    g = jnp.asarray(arm_robot.gravity)
+
+    def tip_x(p1):  # p1 in kPa, cavity_1
+        z = jnp.zeros(12).at[0].set(1e3 * p1)
+        return arm_model.marker_positions(u0(mat, z, g))[-1, 0]
+
+    grad = float(jax.grad(tip_x)(10.0))
+    h = 0.5
+    fd = (float(tip_x(10.0 + h)) - float(tip_x(10.0 - h))) / (2 * h)
+    assert grad < 0  # cavity_1 at +x: tip moves to -x
+    assert abs(grad - fd) <= 1e-3 * abs(fd)
+
+
+def test_cli_contract_outputs(arm_robot, tmp_path, capsys):
+    toml = str(arm_robot.path)
+    assert main(["equilibrium", toml, "--json", "--pressure", "cavity_2=20kPa"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) >= {"converged", "iterations", "residual", "markers", "cavity_volumes"}
+    assert out["converged"] and len(out["cavity_volumes"]) == 12 and len(out["markers"]["tip"]) == 3
+    assert out["markers"]["tip"][1] < -1e-3  # cavity_2 sits at +y: bends to -y
+    assert main(["modes", toml, "-n", "4", "--json"]) == 0
+    f = json.loads(capsys.readouterr().out)["frequencies_hz"]
+    assert len(f) == 4 and np.all(np.diff(f) >= 0) and 0.3 < f[0] < 10
+    assert main(["linearize", toml, "--out", str(tmp_path / "lin.mat")]) == 0
+    lin = sj.load_linearization(tmp_path / "lin.mat")
+    assert lin.H.shape == (12, lin.n) and lin.C.shape == (12, 2 * lin.n)
+    # H = dV/dq is translation invariant: the net pressure force on a closed cavity is zero
+    full = np.zeros((12, 3 * len(lin.rest)))
+    full[:, lin.free_dofs] = lin.H.toarray()
+    net = full.reshape(12, -1, 3).sum(axis=1)
+    assert np.abs(net).max() < 1e-10 * np.abs(full).sum(axis=1).max()
