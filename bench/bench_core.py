@@ -47,7 +47,7 @@ def bench_arm(mesh: str, repeat: int) -> dict:
     mat = sj.Material(robot.young_modulus, robot.poisson_ratio, robot.density)
     z = jnp.zeros(model.m)
     g = jnp.asarray(robot.gravity)
-    u = jnp.asarray(1e-4 * np.random.default_rng(0).standard_normal(model.n))
+    u = jnp.zeros(model.n)
     res = {"mesh": mesh, "nodes": model.mesh.n_nodes, "tets": model.mesh.n_tets, "free_dofs": model.n,
            "nnz": model.pattern.nnz, "model_setup_s": setup}
 
@@ -61,6 +61,8 @@ def bench_arm(mesh: str, repeat: int) -> dict:
     jax.block_until_ready(model.gravity_force(mat, g))
     res["jit_compile_s"] = time.perf_counter() - t
 
+    # kernels timed at the (physical) equilibrium under gravity
+    u = jnp.asarray(sj.solve_equilibrium(model).u)
     xe = model.positions_flat(u)[jnp.asarray((3 * model.mesh.tets[:, :, None] + np.arange(3)).reshape(-1, 12))]
     dm_inv, vol = jnp.asarray(model._dm_inv), jnp.asarray(model.rest_volumes)
     mu, lam = lame(mat.young_modulus, mat.poisson_ratio)
@@ -68,9 +70,14 @@ def bench_arm(mesh: str, repeat: int) -> dict:
     hess(xe).block_until_ready()
     res["force_s"] = median_time(lambda: model.residual(u, mat, z, g), repeat)
     res["element_hessians_s"] = median_time(lambda: hess(xe), repeat)
-    res["hessians_plus_assembly_s"] = median_time(lambda: model.tangent_values(u, mat, z), repeat)
-    res["assembly_s"] = res["hessians_plus_assembly_s"] - res["element_hessians_s"]
-    K = model.stiffness(u, mat, z)
+    he = hess(xe).reshape(-1)
+    scatter = jnp.asarray(model.pattern.tet_scatter)
+    nnz = model.pattern.nnz
+    assemble = jax.jit(lambda v: jax.ops.segment_sum(v, scatter, num_segments=nnz + 1)[:nnz])
+    assemble(he).block_until_ready()
+    res["assembly_s"] = median_time(lambda: assemble(he), repeat)
+    res["tangent_total_s"] = median_time(lambda: model.tangent_values(u, mat, z), repeat)
+    K = model.pattern.symmetric_csc(model.tangent_values(u, mat, z))
     solver = SparseSolver()
     solver.factorize(K)
     res["factorization_method"] = solver.method
@@ -81,7 +88,7 @@ def bench_arm(mesh: str, repeat: int) -> dict:
 
     def newton_iteration():
         r = model.residual(u, mat, z, g)
-        A = model.pattern.matrix(model.tangent_values(u, mat, z))
+        A = model.pattern.symmetric_csc(model.tangent_values(u, mat, z))
         du = solver.factorize(A, positive_definite=True).solve(np.asarray(r))
         cand = u - jnp.asarray(du)
         model.element_jacobians(cand).block_until_ready()
@@ -152,7 +159,7 @@ def main():
     print(json.dumps(result, indent=1))
     print()
     print(f"arm_{a.mesh}: {arm['tets']} tets, {arm['free_dofs']} free DOFs")
-    for k in ("force_s", "element_hessians_s", "assembly_s", "factorization_s", "solve_s", "newton_iteration_s",
+    for k in ("force_s", "element_hessians_s", "assembly_s", "tangent_total_s", "factorization_s", "solve_s", "newton_iteration_s",
               "equilibrium_gravity_s", "jit_compile_s"):
         print(f"  {k:28s} {arm[k]:9.4f}")
     if "skfem_s" in cant:

@@ -62,11 +62,15 @@ def solve_cantilever_skfem(points, tets, fixed_nodes, E, nu, rho, g, *, load_ste
     its = 0
     for step in range(1, load_steps + 1):
         lf = step / load_steps
+        last = np.inf
         for _ in range(max_iter):
             prev = basis.interpolate(u)
             r = skfem.asm(internal, basis, prev=prev) - lf * fg
-            if np.linalg.norm(r[free]) <= rtol * np.linalg.norm(lf * fg[free]):
+            rel = np.linalg.norm(r[free]) / np.linalg.norm(lf * fg[free])
+            # same test as softjax: rtol, or the round-off floor (within 1e3 rtol, no longer halving)
+            if rel <= rtol or (rel <= 1e3 * rtol and rel > 0.5 * last):
                 break
+            last = rel
             K = skfem.asm(tangent, basis, prev=prev)
             du = spla.spsolve(K[free][:, free].tocsc(), -r[free])
             u[free] += du

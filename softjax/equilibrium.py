@@ -71,7 +71,7 @@ def _newton(model, solver, material, z, g, u, *, rtol, max_iter, stats, history,
     for it in range(1, max_iter + 1):
         if rn <= rtol * f_ref:
             return u, True, it - 1, rn / f_ref, factor, ""
-        A = model.pattern.matrix(model.tangent_values(u, material, zj))
+        A = model.pattern.symmetric_csc(model.tangent_values(u, material, zj))
         du = None
         try:
             factor = solver.factorize(A, positive_definite=True)
@@ -87,7 +87,7 @@ def _newton(model, solver, material, z, g, u, *, rtol, max_iter, stats, history,
                 du, factor = cand, lu
                 stats["superlu"] = stats.get("superlu", 0) + 1
         if du is None or not np.all(np.isfinite(du)) or np.dot(du, np.asarray(r)) >= 0:
-            Ap = model.pattern.matrix(model.projected_tangent_values(u, material, zj))
+            Ap = model.pattern.symmetric_csc(model.projected_tangent_values(u, material, zj))
             Ap = Ap + 1e-12 * abs(Ap.diagonal()).max() * _eye(Ap.shape[0])
             factor = solver.factorize(Ap)
             du = -factor.solve(np.asarray(r))
@@ -238,7 +238,7 @@ def equilibrium_function(model: FEModel, *, rtol: float = 1e-11, solver: str = "
         fac = cache.get(_key(u))
         if fac is None or fac.method != "cholmod":
             mat = Material(float(E), float(nu), float(rho))
-            A = model.pattern.matrix(model.tangent_values(jnp.asarray(u), mat, jnp.asarray(z)))
+            A = model.pattern.symmetric_csc(model.tangent_values(jnp.asarray(u), mat, jnp.asarray(z)))
             fac = sparse_solver.factorize(A)
         return np.asarray(fac.solve(np.asarray(ubar)), dtype=np.float64)
 

@@ -92,6 +92,10 @@ class SparsityPattern:
         """scipy CSR matrix from values in this pattern."""
         return sp.csr_matrix((np.asarray(data), self.indices, self.indptr), shape=(self.n, self.n))
 
+    def symmetric_csc(self, data) -> sp.csc_matrix:
+        """The same matrix as CSC without a transpose (valid because the pattern and values are symmetric)."""
+        return sp.csc_matrix((np.asarray(data), self.indices, self.indptr), shape=(self.n, self.n))
+
 
 def _build_pattern(n, tet_free, tri_free) -> SparsityPattern:
     def pairs(dofs):

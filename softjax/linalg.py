@@ -91,7 +91,8 @@ class SparseSolver:
             warnings.simplefilter("error", getattr(_cholmod, "CholmodWarning", Warning))
             try:
                 if self._symbolic is None or key != self._pattern_key:
-                    self._symbolic = _cholmod.analyze(A, mode="supernodal")
+                    # nested dissection gave the least fill on the arm (5.4M vs 5.6M nnz(L) for AMD)
+                    self._symbolic = _cholmod.analyze(A, mode="supernodal", ordering_method="nesdis")
                     self._pattern_key = key
                 f = self._symbolic.cholesky(A)
                 return Factorization("cholmod", f.solve_A, n, logdet=f.logdet)

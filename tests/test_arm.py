@@ -75,7 +75,7 @@ def test_cli_contract_outputs(arm_robot, tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert set(out) >= {"converged", "iterations", "residual", "markers", "cavity_volumes"}
     assert out["converged"] and len(out["cavity_volumes"]) == 12 and len(out["markers"]["tip"]) == 3
-    assert out["markers"]["tip"][1] < -1e-3  # cavity_2 sits at +y: bends to -y
+    assert out["markers"]["tip"][1] < arm_robot.markers[-1].position[1] - 1e-3  # cavity_2 at +y: bends to -y
     assert main(["modes", toml, "-n", "4", "--json"]) == 0
     f = json.loads(capsys.readouterr().out)["frequencies_hz"]
     assert len(f) == 4 and np.all(np.diff(f) >= 0) and 0.3 < f[0] < 10

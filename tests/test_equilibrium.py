@@ -108,3 +108,23 @@ def test_non_converging_newton_raises_clear_error():
     with pytest.raises(sj.ConvergenceError, match="did not converge") as ei:
         sj.solve_equilibrium(model, MAT, None, 200 * G, max_iter=2, min_load_increment=0.25)
     assert ei.value.result is not None and not ei.value.result.converged
+
+
+def test_extreme_pressure_reports_failure_without_nan():
+    """Pressure far beyond what the walls can take: a clear error, the last good state kept (no NaN)."""
+    mesh = hollow_cube()
+    model = sj.FEModel(mesh, fixed_nodes=mesh.group_nodes("bottom"), cavities={"c": "cavity"})
+    with pytest.raises(sj.ConvergenceError) as ei:
+        sj.solve_equilibrium(model, MAT, np.array([1e9]), np.zeros(3), max_iter=8, min_load_increment=1e-3)
+    res = ei.value.result
+    assert np.all(np.isfinite(res.u)) and 0 <= res.load_factor < 1
+    assert np.min(np.asarray(model.element_jacobians(res.u))) > 0
+    assert "load factor" in str(ei.value)
+
+
+def test_superlu_path_gives_the_same_equilibrium():
+    mesh, fixed, model = cantilever(11, 3, 3)
+    a = sj.solve_equilibrium(model, MAT, None, G, solver="superlu")
+    b = sj.solve_equilibrium(model, MAT, None, G)
+    assert a.converged and set(a.solver_methods) <= {"superlu", "projected"}
+    np.testing.assert_allclose(a.u, b.u, atol=1e-9 * np.abs(b.u).max())
