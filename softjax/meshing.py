@@ -42,6 +42,9 @@ __all__ = [
     "PRESETS",
     "SHIPPED_GMSH_VERSION",
     "generate_arm_mesh",
+    "faceted_polygons",
+    "faceted_cavity_volume",
+    "faceted_wall_thickness",
     "marker_positions",
     "write_robot_toml",
     "tet_quality",
@@ -170,14 +173,22 @@ def marker_positions(geometry: ArmGeometry = ARM) -> dict[str, tuple[float, floa
 # gmsh's Mesh.Algorithm (1 = MeshAdapt gave the best count/quality trade-off),
 # ``netgen`` Mesh.OptimizeNetgen.
 #
-# The full 192-rib geometry has ~1,300 boundary faces; about 33k tets is the
-# least that keeps the radius ratio above ~0.05 (coarser settings produce
-# slivers or fail boundary recovery), so "coarse" is far above the 3k-8k that
-# was hoped for. "paper" reproduces the paper's mesh size (45,116 tets /
-# 11,810 nodes).
+# The full curved 192-rib geometry has ~1,300 boundary faces; about 33k tets
+# is the least that keeps the radius ratio above ~0.05 ("coarse-curved").
+# "coarse" therefore meshes the faceted variant (planar faces, see
+# _build_arm_faceted): ~12.5k tets. "paper" (curved) reproduces the paper's
+# mesh size (45,116 tets / 11,810 nodes).
 PRESETS: dict[str, dict] = {
-    "coarse": dict(size_core=0.04, size_wall=0.008, arc_outer=3, arc_inner=1, radial=2,
-                   vertical=1, circle_points=3, algorithm_2d=1, netgen=1),
+    # faceted geometry (see _build_arm_faceted): planar faces only. 12-gon body,
+    # trapezoid ribs (1 outer chord), triangular channel notch on the inner chord.
+    # MeshAdapt 2D, no Netgen pass (it added nodes and made slivers here),
+    # every cavity edge one segment (cavity_edge > longest rib edge).
+    "coarse": dict(faceted=True, n_sides=12, rib_outer_chords=1, channel_sides=3,
+                   size_max=0.015, size_min=0.0, extend_from_boundary=0, cavity_edge=0.02,
+                   algorithm_2d=1, netgen=0, optimize_threshold=0.3),
+    # curved (exact CAD) geometry
+    "coarse-curved": dict(size_core=0.04, size_wall=0.008, arc_outer=3, arc_inner=1, radial=2,
+                          vertical=1, circle_points=3, algorithm_2d=1, netgen=1),
     "paper": dict(size_core=0.04, size_wall=0.007, arc_outer=4, arc_inner=1, radial=3,
                   vertical=1, circle_points=3, algorithm_2d=1, netgen=1),
 }
@@ -340,6 +351,218 @@ def _build_arm(gmsh, g: ArmGeometry) -> dict:
 
 
 # --------------------------------------------------------------------------
+# faceted geometry (planar faces only; used by the "coarse" preset)
+# --------------------------------------------------------------------------
+#
+# The curved design needs ~13.6k boundary triangles (every curved rib face and
+# the cylinder need several triangles per arc), i.e. >30k tets. The faceted
+# variant keeps the topology and every axial dimension (3 segments x 4
+# cavities x 16 ribs of 3.1 mm with 3 mm gaps, base, channel, markers) but
+# replaces each curved surface by planes, so that a planar face can be meshed
+# with a handful of triangles:
+#
+# * body: regular ``n_sides``-gon prism with circumradius R (a vertex at the
+#   marker azimuth, so the markers (0, R, z) lie on vertical edges);
+# * rib: prism over the polygon whose vertices lie on the original arcs:
+#   ``rib_outer_chords`` chords replace the outer 60 deg arc (r = rib_r_outer),
+#   one chord the inner arc (r = rib_r_inner). The rib corners at +-30 deg face
+#   12-gon vertices: wall (R - r_o) cos 15 deg = 1.93 mm there (with 2 chords
+#   the outer rib faces are parallel to the body faces, 1.93 mm everywhere;
+#   with 1 chord, the "coarse" choice, the wall grows to 4.6 mm mid-rib);
+# * channel, same cross-section area as the circle of channel_radius:
+#   ``channel_sides`` = 3: triangle on the inner rib chord ("notch", adds one
+#   vertex per rib face; used by "coarse"), 4: square centred at
+#   r = channel_r, 0: strip along the inner rib face ("spine").
+# Each extra CAD vertex per rib level costs 384 mesh nodes, hence the choices;
+# with 192 ribs even the faceted arm does not go below ~12k tets with
+# acceptable quality (every rib level needs its own boundary vertices).
+
+
+def faceted_polygons(g: ArmGeometry, n_sides: int = 12, rib_outer_chords: int = 2,
+                     channel_sides: int = 4) -> dict:
+    """2-D cross-sections (counter-clockwise, metres) of the faceted arm.
+
+    ``body``: the outer polygon; ``rib`` / ``channel``: the cavity at azimuth 0.
+    """
+    a0 = math.radians(g.marker_azimuth_deg)
+    body = [(g.radius * math.cos(a0 + 2 * math.pi * i / n_sides),
+             g.radius * math.sin(a0 + 2 * math.pi * i / n_sides)) for i in range(n_sides)]
+    half = 0.5 * math.radians(g.rib_angle_deg)
+    rib = [(g.rib_r_outer * math.cos(a), g.rib_r_outer * math.sin(a))
+           for a in np.linspace(-half, half, rib_outer_chords + 1)]
+    rib += [(g.rib_r_inner * math.cos(half), g.rib_r_inner * math.sin(half)),
+            (g.rib_r_inner * math.cos(half), -g.rib_r_inner * math.sin(half))]
+    area = math.pi * g.channel_radius**2
+    if channel_sides == 0:
+        # "spine": a strip along the inner rib face, bounded by the inner-face and
+        # the two side-face planes, so it adds no vertices between the ribs
+        t = math.tan(half)
+        x0 = g.rib_r_inner * math.cos(half)
+        x1 = math.sqrt(x0 * x0 + area / t)  # tan(half) * (x1^2 - x0^2) = area
+        channel = [(x0, -x0 * t), (x1, -x1 * t), (x1, x1 * t), (x0, x0 * t)]
+    elif channel_sides == 3:
+        # "notch": triangle on the inner rib chord (shares its two vertices)
+        x0 = g.rib_r_inner * math.cos(half)
+        y0 = g.rib_r_inner * math.sin(half)
+        channel = [(x0, -y0), (x0 + area / y0, 0.0), (x0, y0)]  # 0.5 * 2 y0 * h = area
+    elif channel_sides == 4:
+        s = 0.5 * math.sqrt(area)
+        channel = [(g.channel_r - s, -s), (g.channel_r + s, -s), (g.channel_r + s, s), (g.channel_r - s, s)]
+    clean = lambda pts: [(_clean(x), _clean(y)) for x, y in pts]  # noqa: E731
+    return {"body": clean(body), "rib": clean(rib), "channel": clean(channel)}
+
+
+def _polygon_area(pts) -> float:
+    p = np.asarray(pts, float)
+    return 0.5 * float(np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]))
+
+
+def faceted_cavity_volume(g: ArmGeometry = ARM, **kw) -> float:
+    """Exact volume of one faceted cavity (ribs + channel pieces in the gaps)."""
+    p = faceted_polygons(g, **kw)
+    return g.rib_count * _polygon_area(p["rib"]) * g.rib_height + \
+        (g.rib_count - 1) * _polygon_area(p["channel"]) * g.rib_gap
+
+
+def faceted_wall_thickness(g: ArmGeometry = ARM, **kw) -> float:
+    """Smallest distance from a rib vertex (any cavity) to the body's side planes."""
+    p = faceted_polygons(g, **kw)
+    body = np.asarray(p["body"])
+    best = np.inf
+    for j in range(g.cavities_per_segment):
+        a = math.radians(g.cavity_azimuth_deg(j))
+        rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        rib = np.asarray(p["rib"]) @ rot.T
+        for i in range(len(body)):
+            e = body[(i + 1) % len(body)] - body[i]
+            n = np.array([e[1], -e[0]]) / np.linalg.norm(e)  # outward (ccw polygon)
+            best = min(best, float(np.min((body[i] - rib) @ n)))
+    return best
+
+
+def _prism(occ, pts, z0: float, h: float):
+    tags = [occ.addPoint(x, y, z0) for x, y in pts]
+    lines = [occ.addLine(tags[i], tags[(i + 1) % len(tags)]) for i in range(len(tags))]
+    face = occ.addPlaneSurface([occ.addCurveLoop(lines)])
+    return [(d, t) for d, t in occ.extrude([(2, face)], 0, 0, h) if d == 3]
+
+
+def _build_arm_faceted(gmsh, g: ArmGeometry, settings: dict) -> dict:
+    """OCC model of the faceted arm; same return value as :func:`_build_arm`."""
+    occ = gmsh.model.occ
+    L = g.length
+    poly = faceted_polygons(g, settings["n_sides"], settings["rib_outer_chords"], settings["channel_sides"])
+    if faceted_wall_thickness(g, n_sides=settings["n_sides"], rib_outer_chords=settings["rib_outer_chords"],
+                              channel_sides=settings["channel_sides"]) <= 0.0:
+        raise ValueError("faceted ribs cut through the outer polygon")
+    body = _prism(occ, poly["body"], -L, L)
+    ribs_z = g.rib_z_ranges(0)
+    z_lo, z_hi = ribs_z[0][0], ribs_z[-1][1]
+    rib = _prism(occ, poly["rib"], z_lo, g.rib_height)
+    ribs = list(rib)
+    for zb, _zt in ribs_z[1:]:
+        c = occ.copy(rib)
+        occ.translate(c, 0, 0, zb - z_lo)
+        ribs += c
+    channel = _prism(occ, poly["channel"], z_lo, z_hi - z_lo)
+    template, _ = occ.fuse(channel, ribs)
+    if len(template) != 1:
+        raise RuntimeError("cavity template is not one connected solid")
+    tools = []
+    for k in range(g.n_segments):
+        dz = g.rib_z_ranges(k)[0][0] - z_lo
+        for j in range(g.cavities_per_segment):
+            c = template if (k, j) == (0, 0) else occ.copy(template)
+            occ.rotate(c, 0, 0, 0, 0, 0, 1, math.radians(g.cavity_azimuth_deg(j)))
+            occ.translate(c, 0, 0, dz)
+            tools += c
+    solid, _ = occ.cut(body, tools)
+    if len(solid) != 1:
+        raise RuntimeError("boolean cut did not produce one volume")
+    pts = [occ.addPoint(*p) for p in marker_positions(g).values()]
+    frag, _ = occ.fragment(solid, [(0, p) for p in pts])
+    occ.synchronize()
+    vols = [t for d, t in frag if d == 3]
+    if len(vols) != 1:
+        raise RuntimeError("fragmenting with marker points changed the volume")
+    vol = vols[0]
+
+    tol = 1e-6
+    top, bottom, outer = [], [], []
+    cav: dict[int, list[int]] = {n: [] for n in range(1, g.n_cavities + 1)}
+    for _, s in gmsh.model.getBoundary([(3, vol)], oriented=False, combined=False):
+        xmin, ymin, zmin, xmax, ymax, zmax = gmsh.model.getBoundingBox(2, s)
+        if zmax - zmin < tol and abs(zmax) < tol:
+            top.append(s)
+        elif zmax - zmin < tol and abs(zmin + L) < tol:
+            bottom.append(s)
+        elif zmax - zmin > L - tol:
+            outer.append(s)
+        else:
+            cx, cy, cz = occ.getCenterOfMass(2, s)
+            k = int(math.floor((-g.base_length - cz) / g.segment_length))
+            az = math.degrees(math.atan2(cy, cx)) % 360.0
+            j = int(round(az / (360.0 / g.cavities_per_segment))) % g.cavities_per_segment
+            if not 0 <= k < g.n_segments:
+                raise RuntimeError(f"unclassified surface {s}")
+            cav[g.cavity_number(k, j)].append(s)
+    if len(top) != 1 or len(bottom) != 1 or len(outer) != settings["n_sides"]:
+        raise RuntimeError(f"outer boundary classification failed: {top} {bottom} {outer}")
+    n_faces = {n: len(v) for n, v in cav.items()}
+    if len(set(n_faces.values())) != 1:
+        raise RuntimeError(f"cavities have different numbers of faces: {n_faces}")
+    return dict(volume=vol, top=top[0], bottom=bottom[0], outer=outer, cavities=cav)
+
+
+def _add_mesh_constraints_faceted(gmsh, info: dict, settings: dict) -> None:
+    """Transfinite cavity edges: ceil(length / cavity_edge) segments each."""
+    if settings.get("size_field"):
+        f = gmsh.model.mesh.field.add("MathEval")
+        gmsh.model.mesh.field.setString(f, "F", repr(float(settings["size_field"])))
+        gmsh.model.mesh.field.setAsBackgroundMesh(f)
+    h = settings.get("cavity_edge")
+    if not h:
+        return
+    surfs = [s for n in sorted(info["cavities"]) for s in sorted(info["cavities"][n])]
+    curves = sorted({abs(c) for _, c in gmsh.model.getBoundary(
+        [(2, s) for s in surfs], combined=False, oriented=False)})
+    for c in curves:
+        n = max(1, math.ceil(gmsh.model.occ.getMass(1, c) / h - 1e-9))
+        gmsh.model.mesh.setTransfiniteCurve(c, n + 1)
+
+
+def _set_options_faceted(gmsh, settings: dict, verbose: bool) -> None:
+    so = gmsh.option.setNumber
+    so("General.Terminal", 1 if verbose else 0)
+    so("General.Verbosity", 5 if verbose else 2)
+    so("General.NumThreads", 1)
+    so("Mesh.MaxNumThreads1D", 1)
+    so("Mesh.MaxNumThreads2D", 1)
+    so("Mesh.MaxNumThreads3D", 1)
+    so("Mesh.RandomSeed", RANDOM_SEED)
+    so("Mesh.RandomFactor", 1e-9)
+    so("Mesh.RandomFactor3D", 1e-12)
+    so("Mesh.Algorithm", settings["algorithm_2d"])
+    so("Mesh.Algorithm3D", 1)
+    so("Mesh.MeshSizeMax", settings["size_max"])
+    so("Mesh.MeshSizeMin", settings["size_min"])
+    so("Mesh.MeshSizeFactor", 1.0)
+    so("Mesh.MeshSizeFromPoints", 1)
+    so("Mesh.MeshSizeFromCurvature", 0)
+    so("Mesh.MeshSizeExtendFromBoundary", settings.get("extend_from_boundary", 1))
+    so("Mesh.MinimumCurvePoints", 2)
+    so("Mesh.Optimize", 1)
+    so("Mesh.OptimizeNetgen", settings["netgen"])
+    so("Mesh.OptimizeThreshold", settings["optimize_threshold"])
+    so("Mesh.Smoothing", 1)
+    so("Mesh.ElementOrder", 1)
+    so("Mesh.MshFileVersion", 4.1)
+    so("Mesh.Binary", 0)
+    so("Mesh.SaveAll", 0)
+    so("Mesh.SaveParametric", 0)
+
+
+# --------------------------------------------------------------------------
 # quality / surface helpers (numpy only)
 # --------------------------------------------------------------------------
 
@@ -473,20 +696,24 @@ def generate_arm_mesh(
     size: float | None = None,
     geometry: ArmGeometry = ARM,
     verbose: bool = False,
+    overrides: dict | None = None,
 ) -> dict:
     """Mesh the arm with gmsh and write ``path`` (MSH 4.1 ASCII, metres).
 
     Physical groups: ``base`` (top face z = 0, triangles), ``cavity_1`` ..
     ``cavity_12`` (closed cavity surfaces, triangles), ``body`` (tets). The
     four marker points are mesh nodes. ``size`` (m) overrides the preset's
-    element size on the outer surface (``size_wall``, see :data:`PRESETS`). The output is deterministic (single-threaded,
+    element size on the outer surface (``size_wall``, or ``size_max`` for the
+    faceted presets, see :data:`PRESETS`); ``overrides`` updates the preset's
+    settings dict (for experiments). The output is deterministic (single-threaded,
     fixed seed): rerunning with the same arguments and gmsh version gives a
     byte-identical file.
 
     Returns a summary dict: ``n_nodes``, ``n_tets``, ``n_triangles``,
     ``quality`` (see :func:`tet_quality`), ``cavity_volumes`` (m^3, list in
     cavity order, from the cavity triangles), ``cavity_volume_exact`` (CAD
-    value), ``body_volume``, ``markers``, ``sha256``, ``seconds``,
+    value of the curved design), ``cavity_volume_faceted`` (exact value of
+    the faceted design, ``None`` for curved presets), ``body_volume``, ``markers``, ``sha256``, ``seconds``,
     ``gmsh_version``, ``settings``.
     """
     import gmsh
@@ -495,9 +722,13 @@ def generate_arm_mesh(
         raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
     geometry.validate()
     settings = dict(PRESETS[preset])
+    settings.update(overrides or {})
     if size is not None:
-        settings["size_wall"] = float(size)
-        settings["size_core"] = max(settings["size_core"], float(size))
+        if settings.get("faceted"):
+            settings["size_max"] = float(size)
+        else:
+            settings["size_wall"] = float(size)
+            settings["size_core"] = max(settings["size_core"], float(size))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
 
@@ -508,9 +739,14 @@ def generate_arm_mesh(
     model_name = "softjax_arm"
     try:
         gmsh.model.add(model_name)
-        _set_options(gmsh, settings, verbose)
-        info = _build_arm(gmsh, geometry)
-        _add_mesh_constraints(gmsh, geometry, info, settings)
+        if settings.get("faceted"):
+            _set_options_faceted(gmsh, settings, verbose)
+            info = _build_arm_faceted(gmsh, geometry, settings)
+            _add_mesh_constraints_faceted(gmsh, info, settings)
+        else:
+            _set_options(gmsh, settings, verbose)
+            info = _build_arm(gmsh, geometry)
+            _add_mesh_constraints(gmsh, geometry, info, settings)
         vol = info["volume"]
         g = gmsh.model
         g.addPhysicalGroup(2, [info["top"]], 1, name="base")
@@ -569,6 +805,9 @@ def generate_arm_mesh(
         "quality": quality,
         "cavity_volumes": cav_vols,
         "cavity_volume_exact": geometry.cavity_volume,
+        "cavity_volume_faceted": (faceted_cavity_volume(
+            geometry, n_sides=settings["n_sides"], rib_outer_chords=settings["rib_outer_chords"],
+            channel_sides=settings["channel_sides"]) if settings.get("faceted") else None),
         "body_volume": body_volume,
         "markers": markers,
         "sha256": _sha256(path),
@@ -680,7 +919,9 @@ def main(argv=None) -> int:
           f"dihedral {q['dihedral_min_deg']:.2f}..{q['dihedral_max_deg']:.2f} deg, "
           f"{q['n_radius_ratio_below_0.1']} tets with radius ratio < 0.1")
     print(f"  cavity volumes {v.min():.4e}..{v.max():.4e} m^3 "
-          f"(spread {(v.max() - v.min()) / v.mean() * 100:.2f} %, exact {ve:.4e}), "
+          f"(spread {(v.max() - v.min()) / v.mean() * 100:.2f} %, exact curved {ve:.4e}"
+          + (f", exact faceted {s['cavity_volume_faceted']:.4e}" if s["cavity_volume_faceted"] else "")
+          + "), "
           f"body {s['body_volume']:.4e} m^3")
     print(f"  sha256 {s['sha256']}")
     return 0

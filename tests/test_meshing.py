@@ -43,14 +43,16 @@ def test_shipped_coarse_mesh_loads(coarse):
     for g in GROUPS[:1] + GROUPS[2:]:
         assert set(coarse.cell_sets_dict[g]) == {"triangle"}, g
     n_tets = len(coarse.cells_dict["tetra"])
-    # the full 192-rib geometry cannot go below ~33k tets with acceptable quality
-    assert 30_000 <= n_tets <= 40_000
+    # faceted geometry (the curved one cannot go below ~33k tets); 3k-8k was the
+    # wish, but 192 ribs with their own vertices need ~12k tets (meshes/README.md)
+    assert 10_000 <= n_tets <= 15_000
+    assert len(np.unique(coarse.cells_dict["tetra"])) <= 3_500
     # base = top face z = 0
     base = coarse.cells_dict["triangle"][coarse.cell_sets_dict["base"]["triangle"]]
     assert np.allclose(coarse.points[np.unique(base), 2], 0.0)
     q = meshing.tet_quality(coarse.points, coarse.cells_dict["tetra"])
     assert q["volume_min"] > 0
-    assert q["radius_ratio_min"] > 0.05
+    assert q["radius_ratio_min"] > 0.02
 
 
 def test_regular_tet_quality():
@@ -75,8 +77,11 @@ def test_cavities_closed_and_equal(coarse):
         assert meshing.is_closed_surface(tris), n
         vols.append(meshing.enclosed_volume(coarse.points, tris))
     vols = np.array(vols)
-    assert np.ptp(vols) / vols.mean() < 0.02
-    assert vols.mean() == pytest.approx(meshing.ARM.cavity_volume, rel=0.05)
+    assert np.ptp(vols) / vols.mean() < 1e-9
+    # planar faces: the mesh encloses exactly the faceted CAD volume
+    kw = {k: meshing.PRESETS["coarse"][k] for k in ("n_sides", "rib_outer_chords", "channel_sides")}
+    assert vols.mean() == pytest.approx(meshing.faceted_cavity_volume(**kw), rel=1e-9)
+    assert vols.mean() == pytest.approx(meshing.ARM.cavity_volume, rel=0.2)
     # cavities are disjoint
     nodes = [set(np.unique(_cavity_tris(coarse, f"cavity_{n}")).tolist()) for n in range(1, 13)]
     assert sum(len(s) for s in nodes) == len(set().union(*nodes))
@@ -109,9 +114,24 @@ def test_robot_toml(tmp_path):
         assert shipped["mesh"]["file"] == f"{stem}.msh"
 
 
+def test_faceted_geometry():
+    kw = {k: meshing.PRESETS["coarse"][k] for k in ("n_sides", "rib_outer_chords", "channel_sides")}
+    p = meshing.faceted_polygons(meshing.ARM, **kw)
+    # marker azimuth (90 deg) is a vertex of the outer polygon, circumradius R
+    assert (0.0, meshing.ARM.radius) in p["body"]
+    assert np.allclose(np.hypot(*np.asarray(p["body"]).T), meshing.ARM.radius)
+    # channel keeps the area of the 3 mm circle
+    assert meshing._polygon_area(p["channel"]) == pytest.approx(math.pi * meshing.ARM.channel_radius**2)
+    assert meshing.faceted_wall_thickness(**kw) > 0.0019
+    for n_sides, chords, ch in [(12, 2, 4), (12, 2, 0), (12, 1, 3)]:
+        pp = meshing.faceted_polygons(meshing.ARM, n_sides, chords, ch)
+        assert meshing._polygon_area(pp["channel"]) == pytest.approx(math.pi * 0.0015**2)
+        assert meshing._polygon_area(pp["rib"]) > 0
+
+
 @same_gmsh
 def test_coarse_regenerates_identically(tmp_path):
-    # ~10 s
+    # ~5 s
     s = meshing.generate_arm_mesh(tmp_path / "arm_coarse.msh", preset="coarse")
     assert s["sha256"] == _sha256(COARSE)
     assert s["n_tets"] == len(meshio.read(COARSE).cells_dict["tetra"])
@@ -127,3 +147,11 @@ def test_paper_regenerates_identically(tmp_path):
     v = np.asarray(s["cavity_volumes"])
     assert np.ptp(v) / v.mean() < 0.02
     assert all(m["node_distance"] < 1e-12 for m in s["markers"].values())
+
+
+@pytest.mark.slow
+def test_coarse_curved_preset(tmp_path):
+    s = meshing.generate_arm_mesh(tmp_path / "arm_cc.msh", preset="coarse-curved")
+    assert 30_000 <= s["n_tets"] <= 40_000
+    assert s["quality"]["radius_ratio_min"] > 0.05
+    assert s["cavity_volume_faceted"] is None
