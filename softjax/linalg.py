@@ -27,6 +27,35 @@ except Exception:  # ImportError or a broken shared library
     HAVE_CHOLMOD = False
 
 
+def _factor_threads():
+    """Context raising the thread count of the BLAS that CHOLMOD links (the system OpenBLAS) only while
+    factorizing: supernodal Cholesky is BLAS-3 and ~2x faster on 2 threads, whereas small BLAS calls
+    elsewhere are much slower threaded, so OPENBLAS_NUM_THREADS stays 1 for everything else.
+    Thread count: $SOFTJAX_FACTOR_THREADS or all cores."""
+    import contextlib
+    import os
+
+    n = int(os.environ.get("SOFTJAX_FACTOR_THREADS", os.cpu_count() or 1))
+    global _BLAS_CTL
+    if _BLAS_CTL is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+
+            ctl = ThreadpoolController()
+            libs = [lib for lib in ctl.lib_controllers
+                    if lib.internal_api == "openblas" and "site-packages" not in lib.filepath
+                    and ".libs" not in lib.filepath]
+            _BLAS_CTL = ctl.select(filepath=[lib.filepath for lib in libs]) if libs else False
+        except Exception:  # threadpoolctl missing or unable to inspect
+            _BLAS_CTL = False
+    if not _BLAS_CTL or n <= 1:
+        return contextlib.nullcontext()
+    return _BLAS_CTL.limit(limits=n)
+
+
+_BLAS_CTL = None
+
+
 class NotPositiveDefinite(FactorizationError):
     """Cholesky failed: the matrix is not (numerically) positive definite."""
 
@@ -94,7 +123,8 @@ class SparseSolver:
                     # nested dissection gave the least fill on the arm (5.4M vs 5.6M nnz(L) for AMD)
                     self._symbolic = _cholmod.analyze(A, mode="supernodal", ordering_method="nesdis")
                     self._pattern_key = key
-                f = self._symbolic.cholesky(A)
+                with _factor_threads():
+                    f = self._symbolic.cholesky(A)
                 return Factorization("cholmod", f.solve_A, n, logdet=f.logdet)
             except (_cholmod.CholmodNotPositiveDefiniteError, _cholmod.CholmodError, Warning) as exc:
                 if positive_definite:
