@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
+from ._typing import Pressures, Vector
 from .errors import MeshError
 from .mesh import MeshTet, locate_points, oriented_cavity_surface
 
@@ -351,7 +352,7 @@ class FEModel:
     def zero(self) -> jnp.ndarray:
         return jnp.zeros(self.n)
 
-    def stiffness(self, u, material, z=None) -> sp.csr_matrix:
+    def stiffness(self, u: Vector, material: Material, z: Pressures | None = None) -> sp.csr_matrix:
         """K = Hess Pi at u (material + pressure-load stiffness), scipy CSR, free DOFs."""
         z = jnp.zeros(self.m) if z is None else jnp.asarray(z, dtype=jnp.float64)
         return self.pattern.matrix(self.tangent_values(jnp.asarray(u), material, z))
@@ -360,11 +361,11 @@ class FEModel:
         """Consistent (or lumped, row-sum) mass matrix, scipy CSR, free DOFs."""
         return self.pattern.matrix(self.mass_values(jnp.asarray(density, dtype=jnp.float64)))
 
-    def H(self, u) -> np.ndarray:
+    def H(self, u: Vector) -> np.ndarray:
         """Actuation matrix H = dV/dq (m x n); nodal actuator force = H.T @ z."""
         return np.asarray(self.actuation_matrix(jnp.asarray(u)))
 
-    def deformed_points(self, u) -> np.ndarray:
+    def deformed_points(self, u: Vector) -> np.ndarray:
         """(N, 3) deformed node positions."""
         return np.asarray(self.positions_flat(jnp.asarray(u))).reshape(-1, 3)
 

@@ -108,7 +108,7 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report")) -> dict:
         "equilibrium_gravity": {
             "converged": eq.converged, "iterations": eq.iterations, "residual": eq.residual,
             "markers": {n: p.tolist() for n, p in zip(model.marker_names, markers)},
-            "tip_sag_m": float(rest_tip[2] - model.marker_rest[tip][2]),
+            "tip_dz_m": float(rest_tip[2] - model.marker_rest[tip][2]),  # < 0: the arm hangs lower
         },
         "single_cavity_max_pressure": singles,
         "modes_hz": freqs.tolist(),
