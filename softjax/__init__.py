@@ -28,6 +28,8 @@ from .equilibrium import EquilibriumResult, equilibrium_function, solve_equilibr
 from .linearize import Linearization, linearize, load_linearization, marker_matrix, save_linearization  # noqa: E402
 from .modes import lowest_modes, modal_damping_ratios  # noqa: E402
 from .io import element_stress, write_vtu  # noqa: E402
+from .schedule import PressureSchedule, ScheduleError  # noqa: E402
+from .dynamics import INTEGRATORS, LinearSimulator, NonlinearSimulator, Trajectory, integrator_amplification  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -38,4 +40,6 @@ __all__ = [
     "HAVE_CHOLMOD", "Factorization", "SparseSolver", "factorize", "EquilibriumResult", "equilibrium_function",
     "solve_equilibrium", "Linearization", "linearize", "load_linearization", "marker_matrix",
     "save_linearization", "lowest_modes", "modal_damping_ratios", "element_stress", "write_vtu",
+    "PressureSchedule", "ScheduleError", "INTEGRATORS", "LinearSimulator", "NonlinearSimulator", "Trajectory",
+    "integrator_amplification",
 ]

@@ -1,0 +1,340 @@
+"""Time integration of the full-order model: nonlinear (eq. 1) and linearized (eq. 9).
+
+Both use the same one-step family on the second-order form M a + D v + f(d) = H^T z:
+
+    d1 = d0 + h v0 + h^2 (b0 a0 + b1 a1),    v1 = v0 + h (g0 a0 + g1 a1)
+
+* ``trapezoidal`` (Newmark average acceleration, b0 = b1 = 1/4, g0 = g1 = 1/2): second order, no numerical
+  damping (|amplification| = 1 for every undamped linear mode) — the default, so identified damping is physical.
+* ``backward-euler`` (b0 = g0 = 0, b1 = g1 = 1; SOFA's EulerImplicitSolver): first order, numerical damping
+  |amplification| = 1 / sqrt(1 + (omega h)^2) per step for an undamped mode.
+
+Damping is Rayleigh, D = alpha M + beta K0 with K0 = K(q0) at the reference equilibrium (the choice of the paper's
+linearization, eq. 5, and of the contract). The nonlinear solver is a modified Newton method on a1 with the
+iteration matrix S = M + g1 h D + b1 h^2 K factorized at q0 and refactorized at the current state only when
+convergence slows; convergence is checked every step, failure raises :class:`ConvergenceError` naming the time.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import time
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import ConvergenceError, ElementInversionError, SoftjaxError
+from .fem import FEModel, Material
+from .linalg import SparseSolver
+from .linearize import Linearization, marker_matrix
+from .schedule import PressureSchedule
+
+__all__ = ["INTEGRATORS", "Trajectory", "LinearSimulator", "NonlinearSimulator", "integrator_amplification"]
+
+#: (b0, b1, g0, g1) of the one-step family above
+INTEGRATORS = {
+    "trapezoidal": (0.25, 0.25, 0.5, 0.5),
+    "backward-euler": (0.0, 1.0, 0.0, 1.0),
+}
+
+
+def _coeffs(name):
+    if name not in INTEGRATORS:
+        raise SoftjaxError(f"unknown integrator {name!r}; choose {' or '.join(INTEGRATORS)}")
+    return INTEGRATORS[name]
+
+
+def integrator_amplification(name: str, omega_h: float, zeta: float = 0.0) -> complex:
+    """Exact one-step amplification (eigenvalue of largest modulus) of ``name`` on x'' + 2 zeta w x' + w^2 x = 0."""
+    b0, b1, g0, g1 = _coeffs(name)
+    w = omega_h  # with h = 1
+    c = 2 * zeta * w
+    # state (d, v, a) -> (d1, v1, a1); a1 from a1 + c v1 + w^2 d1 = 0
+    S = 1 + c * g1 + w**2 * b1
+    T = np.zeros((3, 3))
+    # a1 = -(c (v0 + g0 a0) + w^2 (d0 + v0 + b0 a0)) / S
+    a_row = -np.array([w**2, c + w**2, c * g0 + w**2 * b0]) / S
+    T[2] = a_row
+    T[0] = np.array([1.0, 1.0, b0]) + b1 * a_row
+    T[1] = np.array([0.0, 1.0, g0]) + g1 * a_row
+    ev = np.linalg.eigvals(T)
+    return complex(ev[np.argmax(np.abs(ev))])
+
+
+@dataclasses.dataclass
+class Trajectory:
+    """Simulation output. ``markers`` (T, k, 3) are marker POSITIONS in m (model frame) at ``times`` (T,)."""
+
+    times: np.ndarray
+    markers: np.ndarray
+    marker_names: list
+    model: str
+    integrator: str
+    dt: float
+    states_u: np.ndarray | None = None  # (S, n) free displacements from rest, every ``stride`` steps
+    states_v: np.ndarray | None = None
+    state_times: np.ndarray | None = None
+    newton_iterations: np.ndarray | None = None
+    refactorizations: int = 0
+    seconds: float = 0.0
+
+    @property
+    def tip(self) -> np.ndarray:
+        i = self.marker_names.index("tip") if "tip" in self.marker_names else -1
+        return self.markers[:, i]
+
+    def to_csv(self, path) -> Path:
+        """CSV per contract §6: ``time_s, <marker>_x, <marker>_y, <marker>_z, ...`` positions in m."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["time_s"] + [f"{n}_{c}" for n in self.marker_names for c in "xyz"])
+            flat = self.markers.reshape(len(self.times), -1)
+            for t, row in zip(self.times, flat):
+                w.writerow([f"{t:.9g}"] + [f"{x:.12g}" for x in row])
+        return path
+
+
+def _progress(total, enabled, desc):
+    if not enabled:
+        return None
+    try:
+        from tqdm.auto import tqdm
+
+        return tqdm(total=total, desc=desc, unit="step", leave=False)
+    except ImportError:  # pragma: no cover
+        return None
+
+
+def _steps(duration, dt):
+    if not (dt > 0 and np.isfinite(dt)):
+        raise SoftjaxError(f"time step must be > 0 s, got {dt}")
+    if not (duration > 0 and np.isfinite(duration)):
+        raise SoftjaxError(f"duration must be > 0 s, got {duration}")
+    n = int(round(duration / dt))
+    if abs(n * dt - duration) > 1e-9 * max(1.0, duration):
+        raise SoftjaxError(f"duration {duration} s is not a multiple of dt = {dt} s")
+    return n
+
+
+def _check_schedule(schedule, names):
+    if not isinstance(schedule, PressureSchedule):
+        raise SoftjaxError("schedule must be a softjax.PressureSchedule")
+    if tuple(schedule.actuator_names) != tuple(names):
+        raise SoftjaxError(
+            f"schedule actuators {list(schedule.actuator_names)} do not match the model's {list(names)}"
+        )
+
+
+class LinearSimulator:
+    """Linearized full-order dynamics (eq. 9) around (q0, z0), iteration matrix factorized once.
+
+    State: x = (v, d), d = q - q0, input u = z - z0. Outputs marker positions markers_q0 + Phi d.
+    """
+
+    def __init__(self, lin: Linearization, dt: float, integrator: str = "trapezoidal", solver: str = "auto"):
+        self.lin, self.dt, self.integrator = lin, float(dt), integrator
+        b0, b1, g0, g1 = self.coeffs = _coeffs(integrator)
+        h = self.dt
+        self.M, self.K, self.D = lin.M.tocsr(), lin.K.tocsr(), lin.D.tocsr()
+        self.Ht = lin.H.T.tocsr()
+        self._solver = SparseSolver(solver)
+        S = (self.M + (g1 * h) * self.D + (b1 * h * h) * self.K).tocsc()
+        self.S = self._solver.factorize(S)
+        self._Mf = SparseSolver(solver).factorize(self.M.tocsc()) if (b0 or g0) else None
+        self.Phi = lin.C[:, lin.n:].tocsr()
+        if lin.markers_q0 is None:
+            raise SoftjaxError("the linearization has no marker positions (markers_q0)")
+        self.y0 = np.asarray(lin.markers_q0)
+
+    def equilibrium(self, z) -> np.ndarray:
+        """Static linear response d = K^-1 H^T (z - z0)."""
+        from .linalg import factorize
+
+        return factorize(self.K.tocsc()).solve(self.Ht @ (np.asarray(z) - self.lin.z0))
+
+    def run(self, schedule: PressureSchedule, duration: float, *, initial="equilibrium", d0=None, v0=None,
+            stride: int | None = None, progress: bool = False) -> Trajectory:
+        """Integrate over ``duration`` s. ``initial``: "equilibrium" (linear static response to z(0)),
+        "reference" (d = 0, the linearization point), "rest" (undeformed: d = rest - q0), or give d0/v0."""
+        t_start = time.perf_counter()
+        lin = self.lin
+        _check_schedule(schedule, lin.actuator_names)
+        nsteps = _steps(duration, self.dt)
+        h = self.dt
+        b0, b1, g0, g1 = self.coeffs
+        times = np.arange(nsteps + 1) * h
+        U = schedule.sample(times) - lin.z0[None, :]
+        n = lin.n
+        if d0 is None:
+            if initial == "equilibrium":
+                d0 = self.equilibrium(schedule.sample([0.0])[0])
+            elif initial == "reference":
+                d0 = np.zeros(n)
+            elif initial == "rest":
+                d0 = (lin.rest - lin.q0).reshape(-1)[lin.free_dofs]
+            else:
+                raise SoftjaxError(f"unknown initial state {initial!r} (equilibrium, reference, rest)")
+        d = np.array(d0, dtype=np.float64)
+        v = np.zeros(n) if v0 is None else np.array(v0, dtype=np.float64)
+        a = self._Mf.solve(self.Ht @ U[0] - self.D @ v - self.K @ d) if self._Mf is not None else np.zeros(n)
+        Y = np.empty((nsteps + 1, self.Phi.shape[0]))
+        Y[0] = self.y0 + self.Phi @ d
+        keep = []
+        bar = _progress(nsteps, progress, "linear")
+        for k in range(1, nsteps + 1):
+            vs = v + (g0 * h) * a
+            ds = d + h * v + (b0 * h * h) * a
+            a = self.S.solve(self.Ht @ U[k] - self.D @ vs - self.K @ ds)
+            v = vs + (g1 * h) * a
+            d = ds + (b1 * h * h) * a
+            Y[k] = self.y0 + self.Phi @ d
+            if stride and k % stride == 0:
+                keep.append((times[k], d.copy(), v.copy()))
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        if not np.all(np.isfinite(Y)):
+            raise SoftjaxError("linear simulation produced non-finite values (unstable time step?)")
+        base = (lin.q0 - lin.rest).reshape(-1)[lin.free_dofs]
+        return Trajectory(
+            times, Y.reshape(nsteps + 1, -1, 3), list(lin.marker_names), "linear", self.integrator, h,
+            states_u=np.array([base + s[1] for s in keep]) if keep else None,
+            states_v=np.array([s[2] for s in keep]) if keep else None,
+            state_times=np.array([s[0] for s in keep]) if keep else None,
+            seconds=time.perf_counter() - t_start,
+        )
+
+
+class NonlinearSimulator:
+    """Nonlinear full-order dynamics M a + D v + grad Pi(u; z(t), g) = 0 (eq. 1) with Rayleigh D = aM + bK0."""
+
+    def __init__(self, model: FEModel, dt: float, integrator: str = "trapezoidal", *, material: Material | None = None,
+                 alpha: float | None = None, beta: float | None = None, gravity=None, reference_u=None,
+                 reference_z=None, rtol: float = 1e-8, max_iter: int = 12, solver: str = "auto"):
+        robot = getattr(model, "robot", None)
+        if material is None:
+            if robot is None:
+                raise SoftjaxError("material not given and the model has no robot description")
+            material = Material(robot.young_modulus, robot.poisson_ratio, robot.density)
+        self.model, self.material, self.dt, self.integrator = model, material, float(dt), integrator
+        self.alpha = float(robot.rayleigh_alpha if alpha is None else alpha)
+        self.beta = float(robot.rayleigh_beta if beta is None else beta)
+        g = robot.gravity if (gravity is None and robot is not None) else (gravity if gravity is not None else (0, 0, 0))
+        self.g = jnp.asarray(g, dtype=jnp.float64)
+        self.coeffs = _coeffs(integrator)
+        self.rtol, self.max_iter = rtol, max_iter
+        self._solver = SparseSolver(solver)
+        zr = np.zeros(model.m) if reference_z is None else np.asarray(reference_z, dtype=np.float64)
+        if reference_u is None:
+            from .equilibrium import solve_equilibrium
+
+            reference_u = solve_equilibrium(model, material, zr, np.asarray(self.g)).u
+        self.reference_u = np.asarray(reference_u)
+        self.M = model.mass_matrix(material.density)
+        self.K0 = model.stiffness(self.reference_u, material, zr)
+        self.D = (self.alpha * self.M + self.beta * self.K0).tocsr()
+        self._Mf = SparseSolver(solver).factorize(self.M.tocsc())
+        b0, b1, g0, g1 = self.coeffs
+        h = self.dt
+        self._c_d, self._c_k = g1 * h, b1 * h * h
+        self.S = self._solver.factorize((self.M + self._c_d * self.D + self._c_k * self.K0).tocsc())
+        self.f_scale = float(np.linalg.norm(np.asarray(model.gravity_force(material, self.g)))) or 1.0
+
+    def static_residual(self, u, z):
+        return np.asarray(self.model.residual(jnp.asarray(u), self.material, jnp.asarray(z), self.g))
+
+    def energy(self, u, v, z=None) -> float:
+        """Total energy 1/2 v^T M v + Pi(u) (elastic + gravity + pressure potential at fixed z)."""
+        z = np.zeros(self.model.m) if z is None else z
+        return float(0.5 * v @ (self.M @ v) + self.model.energy(jnp.asarray(u), self.material, jnp.asarray(z), self.g))
+
+    def _refactor(self, u, z):
+        K = self.model.pattern.symmetric_csc(self.model.tangent_values(jnp.asarray(u), self.material, jnp.asarray(z)))
+        S = (self.M + self._c_d * self.D).tocsc() + self._c_k * K
+        self.S = self._solver.factorize(S)
+
+    def run(self, schedule: PressureSchedule, duration: float, *, initial="equilibrium", u0=None, v0=None,
+            stride: int | None = None, progress: bool = False) -> Trajectory:
+        """Integrate over ``duration`` s. ``initial``: "equilibrium" (static equilibrium under gravity and z(0)),
+        "rest" (undeformed, released under gravity), or give ``u0``/``v0`` (free displacements / velocities)."""
+        from .equilibrium import solve_equilibrium
+
+        t_start = time.perf_counter()
+        model = self.model
+        _check_schedule(schedule, model.cavity_names)
+        nsteps = _steps(duration, self.dt)
+        h = self.dt
+        b0, b1, g0, g1 = self.coeffs
+        times = np.arange(nsteps + 1) * h
+        Z = schedule.sample(times)
+        if u0 is None:
+            if initial == "equilibrium":
+                u0 = solve_equilibrium(model, self.material, Z[0], np.asarray(self.g), u0=self.reference_u).u
+            elif initial == "rest":
+                u0 = np.zeros(model.n)
+            else:
+                raise SoftjaxError(f"unknown initial state {initial!r} (equilibrium, rest)")
+        u = np.array(u0, dtype=np.float64)
+        v = np.zeros(model.n) if v0 is None else np.array(v0, dtype=np.float64)
+        a = -self._Mf.solve(self.D @ v + self.static_residual(u, Z[0]))
+        Y = np.empty((nsteps + 1, len(model.marker_names), 3))
+        Y[0] = np.asarray(model.marker_positions(jnp.asarray(u)))
+        iters = np.zeros(nsteps + 1, dtype=np.int32)
+        keep, refac = [], 0
+        bar = _progress(nsteps, progress, "nonlinear")
+        for k in range(1, nsteps + 1):
+            z1 = Z[k]
+            vs = v + (g0 * h) * a
+            us = u + h * v + (b0 * h * h) * a
+            a1 = a.copy()
+            converged, last, refreshed = False, np.inf, False
+            for it in range(1, self.max_iter + 1):
+                v1 = vs + (g1 * h) * a1
+                u1 = us + (b1 * h * h) * a1
+                r_static = self.static_residual(u1, z1)
+                Ma = self.M @ a1
+                R = Ma + self.D @ v1 + r_static
+                rn = float(np.linalg.norm(R))
+                scale = max(self.f_scale, float(np.linalg.norm(Ma)))
+                if not np.isfinite(rn):
+                    break
+                if rn <= self.rtol * scale:
+                    converged = True
+                    break
+                if it > 1 and (rn > 0.5 * last or it >= 6) and not refreshed:
+                    self._refactor(u1, z1)  # slow contraction: refresh the iteration matrix here
+                    refac += 1
+                    refreshed = True
+                last = rn
+                a1 = a1 - self.S.solve(R)
+            iters[k] = it
+            if not converged:
+                jmin = float(np.min(np.asarray(model.element_jacobians(jnp.asarray(us + (b1 * h * h) * a1)))))
+                cause = "element inversion (J <= 0)" if not (jmin > 0) else (
+                    "non-finite residual" if not np.isfinite(rn) else f"residual {rn / scale:.2e} after {it} iterations")
+                partial = Trajectory(times[:k], Y[:k], list(model.marker_names), "nonlinear", self.integrator, h,
+                                     newton_iterations=iters[:k], refactorizations=refac)
+                err = ElementInversionError if "inversion" in cause else ConvergenceError
+                raise err(f"nonlinear step did not converge at t = {times[k]:.6g} s: {cause} "
+                          f"(dt = {h:g} s; try a smaller dt)", partial)
+            u, v, a = u1, v1, a1
+            Y[k] = np.asarray(model.marker_positions(jnp.asarray(u)))
+            if stride and k % stride == 0:
+                keep.append((times[k], u.copy(), v.copy()))
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(newton=it)
+        if bar is not None:
+            bar.close()
+        return Trajectory(
+            times, Y, list(model.marker_names), "nonlinear", self.integrator, h,
+            states_u=np.array([s[1] for s in keep]) if keep else None,
+            states_v=np.array([s[2] for s in keep]) if keep else None,
+            state_times=np.array([s[0] for s in keep]) if keep else None,
+            newton_iterations=iters, refactorizations=refac, seconds=time.perf_counter() - t_start,
+        )
