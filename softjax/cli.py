@@ -115,6 +115,45 @@ def cmd_modes(args):
     return 0
 
 
+def cmd_simulate(args):
+    from .dynamics import LinearSimulator, NonlinearSimulator
+    from .equilibrium import solve_equilibrium
+    from .fem import FEModel
+    from .linearize import linearize
+    from .robot import load_robot
+    from .schedule import PressureSchedule
+
+    robot = load_robot(args.robot)
+    model = FEModel.from_robot(robot)
+    sched = PressureSchedule.from_csv(args.schedule, robot.actuator_names, units=args.pressure_units,
+                                      interpolation=args.interpolation).clipped(robot.max_pressures)
+    g = np.zeros(3) if args.no_gravity else np.asarray(robot.gravity)
+    ref = solve_equilibrium(model, None, np.zeros(model.m), g)
+    stride = args.vtu_stride if args.vtu else None
+    if args.model == "linear":
+        lin = linearize(model, ref.u, np.zeros(model.m))
+        sim = LinearSimulator(lin, args.dt, args.integrator)
+        tr = sim.run(sched, args.duration, initial=args.initial, stride=stride, progress=not args.quiet)
+    else:
+        sim = NonlinearSimulator(model, args.dt, args.integrator, gravity=g, reference_u=ref.u)
+        tr = sim.run(sched, args.duration, initial=args.initial, stride=stride, progress=not args.quiet)
+    tr.to_csv(args.out)
+    if args.vtu:
+        from .io import write_vtu_series
+
+        write_vtu_series(args.vtu, model, tr, sim_material(robot))
+    steps = len(tr.times) - 1
+    print(f"wrote {args.out}: {steps} steps of {args.dt:g} s, {args.model} model, {args.integrator}, "
+          f"{tr.seconds:.2f} s ({steps / max(tr.seconds, 1e-9):.1f} steps/s)", file=sys.stderr)
+    return 0
+
+
+def sim_material(robot):
+    from .fem import Material
+
+    return Material(robot.young_modulus, robot.poisson_ratio, robot.density)
+
+
 def cmd_mesh(args):
     from . import meshing
 
@@ -162,6 +201,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-n", type=int, default=6)
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_modes)
+
+    s = sub.add_parser("simulate", help="time integration under a pressure schedule (marker CSV, VTU series)")
+    s.add_argument("robot", help="robot TOML")
+    s.add_argument("--schedule", required=True, help="CSV time_s,<actuator>,... (Pa unless --pressure-units)")
+    s.add_argument("--pressure-units", default="Pa", choices=["Pa", "kPa", "mbar", "bar"])
+    s.add_argument("--interpolation", default="zoh", choices=["zoh", "linear"])
+    s.add_argument("--duration", type=float, required=True, help="s")
+    s.add_argument("--dt", type=float, required=True, help="time step in s")
+    s.add_argument("--integrator", default="trapezoidal", choices=["trapezoidal", "backward-euler"])
+    s.add_argument("--model", default="nonlinear", choices=["nonlinear", "linear"])
+    s.add_argument("--initial", default="equilibrium", choices=["equilibrium", "rest"])
+    s.add_argument("--no-gravity", action="store_true")
+    s.add_argument("--out", required=True, help="marker positions CSV (m)")
+    s.add_argument("--vtu", default=None, help="directory for a VTU time series (+ .pvd for ParaView)")
+    s.add_argument("--vtu-stride", type=int, default=5, help="write every k-th step")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("mesh", help="generate meshes (needs gmsh: pip install 'softjax[mesh]')")
     msub = s.add_subparsers(dest="what", required=True)

@@ -215,7 +215,7 @@ class NonlinearSimulator:
 
     def __init__(self, model: FEModel, dt: float, integrator: str = "trapezoidal", *, material: Material | None = None,
                  alpha: float | None = None, beta: float | None = None, gravity=None, reference_u=None,
-                 reference_z=None, rtol: float = 1e-8, max_iter: int = 12, solver: str = "auto"):
+                 reference_z=None, rtol: float = 1e-7, max_iter: int = 25, solver: str = "auto"):
         robot = getattr(model, "robot", None)
         if material is None:
             if robot is None:
@@ -243,7 +243,9 @@ class NonlinearSimulator:
         h = self.dt
         self._c_d, self._c_k = g1 * h, b1 * h * h
         self.S = self._solver.factorize((self.M + self._c_d * self.D + self._c_k * self.K0).tocsc())
-        self.f_scale = float(np.linalg.norm(np.asarray(model.gravity_force(material, self.g)))) or 1.0
+        self.residual_log = None  # set to a list to record (step, iteration, ||R||)
+        self._fg = -np.asarray(model.gravity_force(material, self.g))
+        self.f_scale = float(np.linalg.norm(self._fg)) or 1.0
 
     def static_residual(self, u, z):
         return np.asarray(self.model.residual(jnp.asarray(u), self.material, jnp.asarray(z), self.g))
@@ -300,13 +302,16 @@ class NonlinearSimulator:
                 Ma = self.M @ a1
                 R = Ma + self.D @ v1 + r_static
                 rn = float(np.linalg.norm(R))
-                scale = max(self.f_scale, float(np.linalg.norm(Ma)))
+                if self.residual_log is not None:
+                    self.residual_log.append((k, it, rn))
+                scale = max(self.f_scale, float(np.linalg.norm(Ma)), float(np.linalg.norm(r_static - self._fg)))
                 if not np.isfinite(rn):
                     break
                 if rn <= self.rtol * scale:
                     converged = True
                     break
-                if it > 1 and (rn > 0.5 * last or it >= 6) and not refreshed:
+                # a refactorization costs ~30 modified-Newton iterations: only when contraction is poor
+                if it > 1 and (rn > 0.7 * last or it >= 10) and not refreshed:
                     self._refactor(u1, z1)  # slow contraction: refresh the iteration matrix here
                     refac += 1
                     refreshed = True

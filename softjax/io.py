@@ -8,7 +8,7 @@ import numpy as np
 
 from .fem import FEModel, Material, lame
 
-__all__ = ["element_stress", "write_vtu"]
+__all__ = ["element_stress", "write_vtu", "write_vtu_series"]
 
 
 def element_stress(model: FEModel, u, material: Material):
@@ -51,3 +51,22 @@ def write_vtu(path, model: FEModel, u, material: Material, *, extra_point_data=N
                     cell_data={"J": [J], "von_mises_Pa": [von_mises(sigma)]}),
     )
     return path
+
+
+def write_vtu_series(directory, model: FEModel, trajectory, material: Material) -> Path:
+    """VTU file per stored state of a :class:`~softjax.dynamics.Trajectory` plus ``series.pvd`` for ParaView."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    if trajectory.states_u is None:
+        raise ValueError("the trajectory stored no states (run with stride=k)")
+    entries = []
+    for i, (t, u) in enumerate(zip(trajectory.state_times, trajectory.states_u)):
+        name = f"state_{i:05d}.vtu"
+        write_vtu(directory / name, model, u, material)
+        entries.append(f'    <DataSet timestep="{t:.9g}" group="" part="0" file="{name}"/>')
+    pvd = directory / "series.pvd"
+    pvd.write_text(
+        '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n  <Collection>\n'
+        + "\n".join(entries) + "\n  </Collection>\n</VTKFile>\n"
+    )
+    return pvd

@@ -143,3 +143,24 @@ def test_schedule_errors_and_clipping(tmp_path):
     assert c.values.max() == 2e4
     s.to_csv(tmp_path / "back.csv")
     np.testing.assert_allclose(PressureSchedule.from_csv(tmp_path / "back.csv", names).values, s.values)
+
+
+def test_cli_simulate_writes_contract_csv(tmp_path, arm_robot):
+    from softjax.cli import main
+
+    sched = tmp_path / "p.csv"
+    sched.write_text("time_s,cavity_1\n0,0\n0.05,30\n")
+    for model in ["linear", "nonlinear"]:
+        out = tmp_path / f"{model}.csv"
+        assert main(["simulate", str(arm_robot.path), "--schedule", str(sched), "--pressure-units", "kPa",
+                     "--duration", "0.2", "--dt", "0.01", "--model", model, "--out", str(out), "--quiet",
+                     "--vtu", str(tmp_path / f"vtu_{model}"), "--vtu-stride", "10"]) == 0
+        rows = out.read_text().splitlines()
+        assert rows[0] == "time_s," + ",".join(f"{m}_{c}" for m in ["m1", "m2", "m3", "tip"] for c in "xyz")
+        assert len(rows) == 22
+        data = np.loadtxt(out, delimiter=",", skiprows=1)
+        assert data[-1, 10] < data[0, 10] - 1e-4  # cavity_1 (+x) pushes the tip to -x
+        assert (tmp_path / f"vtu_{model}" / "series.pvd").exists()
+    lin = np.loadtxt(tmp_path / "linear.csv", delimiter=",", skiprows=1)
+    non = np.loadtxt(tmp_path / "nonlinear.csv", delimiter=",", skiprows=1)
+    assert np.abs(lin - non)[:, 1:].max() < 0.1 * np.abs(non[:, 10] - non[0, 10]).max()
