@@ -11,6 +11,9 @@ _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)
+# softjax's host callbacks (Newton, CHOLMOD) call back into jitted JAX functions; with asynchronous CPU
+# dispatch such nested calls can deadlock, so softjax runs CPU computations synchronously.
+_jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 from .errors import (  # noqa: E402
     ConvergenceError,
@@ -29,6 +32,7 @@ from .linearize import Linearization, linearize, load_linearization, marker_matr
 from .modes import lowest_modes, modal_damping_ratios  # noqa: E402
 from .io import element_stress, write_vtu  # noqa: E402
 from .schedule import PressureSchedule, ScheduleError  # noqa: E402
+from .rollout import FactorRegistry, LinearRollout, RolloutParams  # noqa: E402
 from .dynamics import INTEGRATORS, LinearSimulator, NonlinearSimulator, Trajectory, integrator_amplification  # noqa: E402
 
 __version__ = "0.1.0"
@@ -41,5 +45,5 @@ __all__ = [
     "solve_equilibrium", "Linearization", "linearize", "load_linearization", "marker_matrix",
     "save_linearization", "lowest_modes", "modal_damping_ratios", "element_stress", "write_vtu",
     "PressureSchedule", "ScheduleError", "INTEGRATORS", "LinearSimulator", "NonlinearSimulator", "Trajectory",
-    "integrator_amplification",
+    "integrator_amplification", "FactorRegistry", "LinearRollout", "RolloutParams",
 ]

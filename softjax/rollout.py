@@ -1,0 +1,232 @@
+"""Differentiable, batchable rollouts of the linearized full-order model (eq. 9) in JAX.
+
+``LinearRollout(model, dt)(params, Z)`` returns marker positions (T+1, markers, 3) for pressures Z (T+1, m)
+sampled at the step times. Everything from the parameters (E, nu, rho, alpha, beta) to the markers is one
+JAX function: q0(E) through the implicit-function-theorem VJP of the equilibrium, K(q0), M, H(q0) by autodiff,
+and the time stepping as a ``lax.scan``. Sparse matrix-vector products run in JAX on the fixed CSR pattern;
+the sparse solves with the iteration matrix S = M + g1 h D + b1 h^2 K go to CHOLMOD through
+``jax.pure_callback`` with a custom VJP:
+
+    x = S^-1 b:   b_bar = S^-1 x_bar  (same factorization, S symmetric),   S_bar_ij = -b_bar_i x_j on the pattern
+
+so the adjoint reuses the forward factorization and never forms a Jacobian. Under ``jax.vmap`` the callback
+receives the whole batch and does one multi-right-hand-side solve. The backward pass stores only every
+``checkpoint``-th state and recomputes the others (``jax.checkpoint`` of chunks): memory O((T/c + c) n).
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .dynamics import _coeffs
+from .equilibrium import equilibrium_function
+from .errors import SoftjaxError
+from .fem import FEModel, Material
+from .linalg import SparseSolver
+
+__all__ = ["RolloutParams", "LinearRollout", "FactorRegistry"]
+
+
+class RolloutParams(NamedTuple):
+    """Differentiable parameters of a rollout (SI): E (Pa), nu, rho (kg/m^3), alpha (1/s), beta (s)."""
+
+    young_modulus: float
+    poisson_ratio: float
+    density: float
+    alpha: float
+    beta: float
+
+
+class FactorRegistry:
+    """Host-side factorizations addressed by integer tokens (bounded LRU)."""
+
+    def __init__(self, pattern, solver="auto", capacity=12):
+        self.pattern, self.capacity = pattern, capacity
+        self._solver = SparseSolver(solver)
+        self._store: dict[int, object] = {}
+        self._keys: dict[int, tuple] = {}
+        self._counter = itertools.count(1)
+        self._lock = threading.Lock()
+        self.factorizations = 0
+
+    def factorize(self, data: np.ndarray) -> np.int32:
+        data = np.ascontiguousarray(data, dtype=np.float64)
+        key = (hash(data[:: max(1, data.size // 4096)].tobytes()), float(data.sum()))
+        with self._lock:
+            for tok, (k, ref) in self._keys.items():
+                if k == key and np.array_equal(ref, data):
+                    return np.int32(tok)
+        f = self._solver.factorize(self.pattern.symmetric_csc(data))
+        with self._lock:
+            tok = next(self._counter)
+            self._store[tok] = f
+            self._keys[tok] = (key, data)
+            self.factorizations += 1
+            while len(self._store) > self.capacity:
+                old = next(iter(self._store))
+                self._store.pop(old)
+                self._keys.pop(old)
+        return np.int32(tok)
+
+    def solve(self, tok, b):
+        f = self._store.get(int(tok))
+        if f is None:
+            raise SoftjaxError(f"factorization token {int(tok)} expired (registry capacity {self.capacity})")
+        return f.solve(b)
+
+
+def _make_solver(registry: FactorRegistry, n: int, rows, cols):
+    """(factorize(data) -> token, solve(data, token, b) -> S^-1 b) as JAX functions with custom VJP."""
+
+    def host_factorize(data):
+        data = np.asarray(data)
+        if data.ndim == 1:
+            return registry.factorize(data)
+        return np.array([registry.factorize(d) for d in data.reshape(-1, data.shape[-1])],
+                        dtype=np.int32).reshape(data.shape[:-1])
+
+    def host_solve(tok, b):
+        tok, b = np.asarray(tok), np.asarray(b, dtype=np.float64)
+        if b.ndim == 1:
+            return registry.solve(tok, b)
+        flat_t, flat_b = tok.reshape(-1), b.reshape(-1, n)
+        out = np.empty_like(flat_b)
+        for t in np.unique(flat_t):  # one multi-RHS solve per distinct matrix
+            sel = np.where(flat_t == t)[0]
+            out[sel] = registry.solve(t, flat_b[sel].T).T
+        return out.reshape(b.shape)
+
+    @jax.custom_vjp
+    def factorize(data):  # an integer handle: no derivative (the gradient flows through ``solve``)
+        return jax.pure_callback(host_factorize, jax.ShapeDtypeStruct((), jnp.int32), data,
+                                 vmap_method="broadcast_all")
+
+    factorize.defvjp(lambda data: (factorize(data), data), lambda data, _: (jnp.zeros_like(data),))
+
+    def _solve_cb(tok, b):
+        return jax.pure_callback(host_solve, jax.ShapeDtypeStruct(b.shape[-1:], jnp.float64), tok, b,
+                                 vmap_method="broadcast_all")
+
+    @jax.custom_vjp
+    def solve(data, tok, b):
+        return _solve_cb(tok, b)
+
+    def fwd(data, tok, b):
+        x = _solve_cb(tok, b)
+        return x, (tok, x)
+
+    def bwd(res, xbar):
+        tok, x = res
+        bbar = _solve_cb(tok, xbar)
+        dbar = -bbar[rows] * x[cols]
+        return dbar, None, bbar
+
+    solve.defvjp(fwd, bwd)
+    return factorize, solve
+
+
+class LinearRollout:
+    """Linear model (eq. 9) around q0(E) under gravity and z0, as a differentiable JAX function.
+
+    Call ``rollout(params, Z, d0=None)``: ``Z`` (T+1, m) pressures in Pa at t_k = k dt; initial state the linear
+    static response to Z[0] (``initial="equilibrium"``) or ``"reference"`` (q0). Returns markers (T+1, k, 3) in m.
+    """
+
+    def __init__(self, model: FEModel, dt: float, integrator: str = "trapezoidal", *, gravity=None, z0=None,
+                 checkpoint: int = 50, solver: str = "auto", equilibrium_rtol: float = 1e-11):
+        self.model, self.dt, self.integrator = model, float(dt), integrator
+        self.coeffs = _coeffs(integrator)
+        robot = getattr(model, "robot", None)
+        g = gravity if gravity is not None else (robot.gravity if robot is not None else (0.0, 0.0, 0.0))
+        self.g = jnp.asarray(g, dtype=jnp.float64)
+        self.z0 = jnp.zeros(model.m) if z0 is None else jnp.asarray(z0, dtype=jnp.float64)
+        self.checkpoint = int(checkpoint)
+        self.registry = FactorRegistry(model.pattern, solver)
+        pat = model.pattern
+        self._rows = jnp.asarray(np.repeat(np.arange(pat.n), np.diff(pat.indptr)))
+        self._cols = jnp.asarray(pat.indices)
+        self._factorize, self._solve = _make_solver(self.registry, model.n, self._rows, self._cols)
+        self._u0 = equilibrium_function(model, rtol=equilibrium_rtol)
+
+    def default_params(self) -> RolloutParams:
+        r = getattr(self.model, "robot", None)
+        if r is None:
+            raise SoftjaxError("model has no robot description: pass RolloutParams explicitly")
+        return RolloutParams(r.young_modulus, r.poisson_ratio, r.density, r.rayleigh_alpha, r.rayleigh_beta)
+
+    def spmv(self, data, x):
+        return jax.ops.segment_sum(data * x[self._cols], self._rows, num_segments=self.model.n,
+                                   indices_are_sorted=True)
+
+    def linearization(self, params: RolloutParams):
+        """(u_eq, K_data, M_data, H) at q0(E) — all differentiable."""
+        p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
+        mat = Material(p.young_modulus, p.poisson_ratio, p.density)
+        u_eq = self._u0(mat, self.z0, self.g)
+        K = self.model.tangent_values(u_eq, mat, self.z0)
+        M = self.model.mass_values(p.density)
+        H = self.model.actuation_matrix(u_eq)
+        return u_eq, K, M, H
+
+    def __call__(self, params: RolloutParams, Z, *, initial: str = "equilibrium"):
+        p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
+        Z = jnp.asarray(Z, dtype=jnp.float64)
+        if Z.ndim != 2 or Z.shape[1] != self.model.m:
+            raise SoftjaxError(f"Z must have shape (steps + 1, {self.model.m}), got {Z.shape}")
+        b0, b1, g0, g1 = self.coeffs
+        h = self.dt
+        u_eq, K, M, H = self.linearization(p)
+        D = p.alpha * M + p.beta * K
+        S = M + (g1 * h) * D + (b1 * h * h) * K
+        tokS = self._factorize(S)
+        U = Z - self.z0[None, :]
+        n = self.model.n
+        if initial == "equilibrium":
+            d0 = self._solve(K, self._factorize(K), H.T @ U[0])
+        elif initial == "reference":
+            d0 = jnp.zeros(n)
+        else:
+            raise SoftjaxError(f"unknown initial state {initial!r} (equilibrium, reference)")
+        v0 = jnp.zeros(n)
+        if b0 or g0:
+            a0 = self._solve(M, self._factorize(M), H.T @ U[0] - self.spmv(K, d0))
+        else:
+            a0 = jnp.zeros(n)
+        model = self.model
+
+        def markers(d):
+            return model.marker_positions(u_eq + d)
+
+        def step(carry, uk):
+            d, v, a = carry
+            vs = v + (g0 * h) * a
+            ds = d + h * v + (b0 * h * h) * a
+            rhs = H.T @ uk - self.spmv(D, vs) - self.spmv(K, ds)
+            a1 = self._solve(S, tokS, rhs)
+            v1 = vs + (g1 * h) * a1
+            d1 = ds + (b1 * h * h) * a1
+            return (d1, v1, a1), markers(d1)
+
+        T = U.shape[0] - 1
+        c = max(1, min(self.checkpoint, T))
+        nchunks, rem = divmod(T, c)
+
+        @jax.checkpoint
+        def chunk(carry, us):
+            return jax.lax.scan(step, carry, us)
+
+        carry = (d0, v0, a0)
+        outs = [markers(d0)[None]]
+        if nchunks:
+            carry, ys = jax.lax.scan(chunk, carry, U[1 : 1 + nchunks * c].reshape(nchunks, c, -1))
+            outs.append(ys.reshape(nchunks * c, *ys.shape[2:]))
+        if rem:
+            carry, ys = jax.lax.scan(step, carry, U[1 + nchunks * c :])
+            outs.append(ys)
+        return jnp.concatenate(outs, axis=0)

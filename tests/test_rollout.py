@@ -1,0 +1,65 @@
+"""Differentiable linear rollouts: agreement with the host simulator, gradients vs finite differences, vmap."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import softjax as sj
+from softjax.dynamics import LinearSimulator
+from softjax.rollout import LinearRollout, RolloutParams
+from softjax.schedule import PressureSchedule
+
+
+@pytest.fixture(scope="module")
+def setup(arm_model, arm_robot):
+    ro = LinearRollout(arm_model, 0.01, checkpoint=16)
+    sched = PressureSchedule.from_dict([0.0, 0.05, 0.3], {"cavity_1": [20e3, 0.0, 10e3], "cavity_7": [0, 0, 15e3]},
+                                       arm_robot.actuator_names)
+    Z = sched.sample(np.arange(61) * 0.01)
+    return ro, sched, Z
+
+
+def test_rollout_matches_host_simulator(setup, arm_model, arm_gravity):
+    ro, sched, Z = setup
+    Y = np.asarray(ro(ro.default_params(), Z))
+    lin = sj.linearize(arm_model, arm_gravity.u)
+    tr = LinearSimulator(lin, 0.01).run(sched, 0.6)
+    assert Y.shape == tr.markers.shape
+    assert np.abs(Y - tr.markers).max() < 1e-10
+
+
+def test_rollout_gradients_match_finite_differences(setup):
+    ro, sched, Z = setup
+    p = ro.default_params()
+    target = np.asarray(ro(p, Z)) + 1e-3
+
+    @jax.jit
+    def loss(q):
+        return jnp.sum((ro(q, Z) - target) ** 2)
+
+    g = jax.grad(loss)(p)
+    for i, name in enumerate(p._fields):
+        h = 1e-4 * p[i]
+        up = list(p)
+        up[i] = p[i] + h
+        dn = list(p)
+        dn[i] = p[i] - h
+        fd = (float(loss(RolloutParams(*up))) - float(loss(RolloutParams(*dn)))) / (2 * h)
+        assert abs(float(g[i]) - fd) <= 1e-4 * abs(fd), name
+    # w.r.t. the input schedule (one direction)
+    gZ = jax.grad(lambda Z_: jnp.sum(ro(p, Z_)[:, -1, 0]))(jnp.asarray(Z))
+    e = np.zeros_like(Z)
+    e[20:, 0] = 1.0
+    h = 10.0
+    fd = (float(jnp.sum(ro(p, Z + h * e)[:, -1, 0])) - float(jnp.sum(ro(p, Z - h * e)[:, -1, 0]))) / (2 * h)
+    assert abs(float(jnp.sum(gZ * e)) - fd) <= 1e-6 * abs(fd)
+
+
+def test_vmap_batches_schedules_with_multi_rhs_solves(setup):
+    ro, sched, Z = setup
+    p = ro.default_params()
+    Zb = np.stack([Z, 0.5 * Z, np.zeros_like(Z)])
+    Yb = jax.jit(jax.vmap(lambda z: ro(p, z)))(Zb)
+    for k in range(3):
+        np.testing.assert_allclose(Yb[k], ro(p, Zb[k]), atol=1e-12)
