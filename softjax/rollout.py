@@ -44,40 +44,61 @@ class RolloutParams(NamedTuple):
 
 
 class FactorRegistry:
-    """Host-side factorizations addressed by integer tokens (bounded LRU)."""
+    """Host-side factorizations addressed by integer tokens.
 
-    def __init__(self, pattern, solver="auto", capacity=12):
+    Keeps the ``capacity`` most recently used factorizations; the matrix values of up to 8x as many tokens
+    are kept so that an evicted factorization (e.g. the forward pass's, needed again by the backward pass
+    after many other solves) is recomputed instead of failing.
+    """
+
+    def __init__(self, pattern, solver="auto", capacity=16):
         self.pattern, self.capacity = pattern, capacity
         self._solver = SparseSolver(solver)
-        self._store: dict[int, object] = {}
-        self._keys: dict[int, tuple] = {}
+        self._factors: dict[int, object] = {}
+        self._data: dict[int, tuple] = {}
         self._counter = itertools.count(1)
         self._lock = threading.Lock()
         self.factorizations = 0
 
+    def _touch(self, store, tok):
+        store[tok] = store.pop(tok)
+
+    def _factor(self, tok):
+        f = self._factors.get(tok)
+        if f is None:
+            entry = self._data.get(tok)
+            if entry is None:
+                raise SoftjaxError(f"factorization token {tok} is unknown or expired")
+            f = self._solver.factorize(self.pattern.symmetric_csc(entry[1]))
+            self.factorizations += 1
+            self._factors[tok] = f
+            while len(self._factors) > self.capacity:
+                self._factors.pop(next(iter(self._factors)))
+        else:
+            self._touch(self._factors, tok)
+        return f
+
     def factorize(self, data: np.ndarray) -> np.int32:
-        data = np.ascontiguousarray(data, dtype=np.float64)
+        data = np.array(data, dtype=np.float64, copy=True)
         key = (hash(data[:: max(1, data.size // 4096)].tobytes()), float(data.sum()))
         with self._lock:
-            for tok, (k, ref) in self._keys.items():
+            for tok, (k, ref) in self._data.items():
                 if k == key and np.array_equal(ref, data):
+                    self._touch(self._data, tok)
+                    self._factor(tok)
                     return np.int32(tok)
-        f = self._solver.factorize(self.pattern.symmetric_csc(data))
-        with self._lock:
             tok = next(self._counter)
-            self._store[tok] = f
-            self._keys[tok] = (key, data)
-            self.factorizations += 1
-            while len(self._store) > self.capacity:
-                old = next(iter(self._store))
-                self._store.pop(old)
-                self._keys.pop(old)
+            self._data[tok] = (key, data)
+            while len(self._data) > 8 * self.capacity:
+                old = next(iter(self._data))
+                self._data.pop(old)
+                self._factors.pop(old, None)
+            self._factor(tok)
         return np.int32(tok)
 
     def solve(self, tok, b):
-        f = self._store.get(int(tok))
-        if f is None:
-            raise SoftjaxError(f"factorization token {int(tok)} expired (registry capacity {self.capacity})")
+        with self._lock:
+            f = self._factor(int(tok))
         return f.solve(b)
 
 

@@ -40,13 +40,15 @@ def test_rollout_gradients_match_finite_differences(setup):
 
     g = jax.grad(loss)(p)
     for i, name in enumerate(p._fields):
-        h = 1e-4 * p[i]
+        # q0 is re-solved (to ~1e-11) in every evaluation: steps large enough to sit above that noise
+        h = (1e-2 if name in ("alpha", "beta") else 1e-3) * p[i]
         up = list(p)
         up[i] = p[i] + h
         dn = list(p)
         dn[i] = p[i] - h
         fd = (float(loss(RolloutParams(*up))) - float(loss(RolloutParams(*dn)))) / (2 * h)
-        assert abs(float(g[i]) - fd) <= 1e-4 * abs(fd), name
+        tol = 1e-3 if name in ("alpha", "beta") else 1e-4  # FD truncation vs q0 noise
+        assert abs(float(g[i]) - fd) <= tol * abs(fd), name
     # w.r.t. the input schedule (one direction)
     gZ = jax.grad(lambda Z_: jnp.sum(ro(p, Z_)[:, -1, 0]))(jnp.asarray(Z))
     e = np.zeros_like(Z)
