@@ -196,6 +196,15 @@ class LinearRollout:
         return u_eq, K, M, H
 
     def __call__(self, params: RolloutParams, Z, *, initial: str = "equilibrium"):
+        """Marker positions (T+1, k, 3) in m for pressures Z (T+1, m) in Pa."""
+        return self._run(params, Z, initial, None)
+
+    def states(self, params: RolloutParams, Z, *, stride: int = 1, initial: str = "equilibrium"):
+        """Snapshots of the state every ``stride`` steps (eq. 13): dict with "acceleration", "velocity",
+        "displacement" (d = q - q0), each (T // stride, n), at t = stride*dt, 2*stride*dt, ..."""
+        return self._run(params, Z, initial, int(stride))
+
+    def _run(self, params, Z, initial, stride):
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
         Z = jnp.asarray(Z, dtype=jnp.float64)
         if Z.ndim != 2 or Z.shape[1] != self.model.m:
@@ -235,6 +244,17 @@ class LinearRollout:
             return (d1, v1, a1), markers(d1)
 
         T = U.shape[0] - 1
+        if stride is not None:
+            if stride < 1 or T % stride:
+                raise SoftjaxError(f"stride {stride} must divide the number of steps {T}")
+
+            def block(carry, us):
+                carry, _ = jax.lax.scan(step, carry, us)
+                d, v, a = carry
+                return carry, {"acceleration": a, "velocity": v, "displacement": d}
+
+            _, snaps = jax.lax.scan(block, (d0, v0, a0), U[1:].reshape(T // stride, stride, -1))
+            return snaps
         c = max(1, min(self.checkpoint, T))
         nchunks, rem = divmod(T, c)
 

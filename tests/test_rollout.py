@@ -65,3 +65,14 @@ def test_vmap_batches_schedules_with_multi_rhs_solves(setup):
     Yb = jax.jit(jax.vmap(lambda z: ro(p, z)))(Zb)
     for k in range(3):
         np.testing.assert_allclose(Yb[k], ro(p, Zb[k]), atol=1e-12)
+
+
+def test_state_snapshots_match_host_simulator(setup, arm_model, arm_gravity):
+    ro, sched, Z = setup
+    snaps = ro.states(ro.default_params(), Z, stride=10)
+    lin = sj.linearize(arm_model, arm_gravity.u)
+    tr = LinearSimulator(lin, 0.01).run(sched, 0.6, stride=10)
+    base = (lin.q0 - lin.rest).reshape(-1)[lin.free_dofs]
+    assert snaps["displacement"].shape == (6, arm_model.n)
+    np.testing.assert_allclose(snaps["displacement"], tr.states_u - base, atol=1e-12)
+    np.testing.assert_allclose(snaps["velocity"], tr.states_v, atol=1e-9)
