@@ -250,6 +250,10 @@ class NonlinearSimulator:
     def static_residual(self, u, z):
         return np.asarray(self.model.residual(jnp.asarray(u), self.material, jnp.asarray(z), self.g))
 
+    def _residual_j(self, u, z):
+        r, j = self.model.residual_and_min_jacobian(jnp.asarray(u), self.material, jnp.asarray(z), self.g)
+        return np.asarray(r), float(j)
+
     def energy(self, u, v, z=None) -> float:
         """Total energy 1/2 v^T M v + Pi(u) (elastic + gravity + pressure potential at fixed z)."""
         z = np.zeros(self.model.m) if z is None else z
@@ -293,12 +297,22 @@ class NonlinearSimulator:
             z1 = Z[k]
             vs = v + (g0 * h) * a
             us = u + h * v + (b0 * h * h) * a
-            a1 = a.copy()
+            # displacement predictor u1 = u0 + h v0 (a1 = -b0/b1 a0): safe after sudden pressure changes
+            a1 = -(b0 / b1) * a
             converged, last, refreshed = False, np.inf, False
+            da = None
             for it in range(1, self.max_iter + 1):
                 v1 = vs + (g1 * h) * a1
                 u1 = us + (b1 * h * h) * a1
-                r_static = self.static_residual(u1, z1)
+                r_static, jmin = self._residual_j(u1, z1)
+                cut = 0
+                while da is not None and cut < 8 and not (np.all(np.isfinite(r_static)) and jmin > 0):
+                    da = 0.5 * da  # the full correction inverted an element: take half of it
+                    a1 = a1 - da
+                    v1 = vs + (g1 * h) * a1
+                    u1 = us + (b1 * h * h) * a1
+                    r_static, jmin = self._residual_j(u1, z1)
+                    cut += 1
                 Ma = self.M @ a1
                 R = Ma + self.D @ v1 + r_static
                 rn = float(np.linalg.norm(R))
@@ -316,7 +330,8 @@ class NonlinearSimulator:
                     refac += 1
                     refreshed = True
                 last = rn
-                a1 = a1 - self.S.solve(R)
+                da = -self.S.solve(R)
+                a1 = a1 + da
             iters[k] = it
             if not converged:
                 jmin = float(np.min(np.asarray(model.element_jacobians(jnp.asarray(us + (b1 * h * h) * a1)))))

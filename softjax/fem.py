@@ -318,6 +318,9 @@ class FEModel:
         def residual(u, material, z, g):
             return jax.grad(energy)(u, material, z, g)
 
+        def residual_and_min_jacobian(u, material, z, g):
+            return jax.grad(energy)(u, material, z, g), jnp.min(element_jacobians(u))
+
         def actuation_matrix(u):
             if not has_tri:
                 return jnp.zeros((0, n))
@@ -337,6 +340,7 @@ class FEModel:
         self.internal_energy = jax.jit(internal_energy)
         self.energy = jax.jit(energy)
         self.residual = jax.jit(residual)
+        self.residual_and_min_jacobian = jax.jit(residual_and_min_jacobian)
         self.gravity_force = jax.jit(gravity_force)
         self.cavity_volumes = jax.jit(cavity_volumes)
         self.actuation_matrix = jax.jit(actuation_matrix)
