@@ -32,7 +32,7 @@ from .linearize import Linearization, linearize, load_linearization, marker_matr
 from .modes import lowest_modes, modal_damping_ratios  # noqa: E402
 from .io import element_stress, write_vtu  # noqa: E402
 from .schedule import PressureSchedule, ScheduleError  # noqa: E402
-from .rollout import FactorRegistry, LinearRollout, RolloutParams  # noqa: E402
+from .rollout import FactorRegistry, LinearRollout, NonlinearRollout, RolloutParams  # noqa: E402
 from .dynamics import INTEGRATORS, LinearSimulator, NonlinearSimulator, Trajectory, integrator_amplification  # noqa: E402
 
 __version__ = "0.1.0"
@@ -45,5 +45,5 @@ __all__ = [
     "solve_equilibrium", "Linearization", "linearize", "load_linearization", "marker_matrix",
     "save_linearization", "lowest_modes", "modal_damping_ratios", "element_stress", "write_vtu",
     "PressureSchedule", "ScheduleError", "INTEGRATORS", "LinearSimulator", "NonlinearSimulator", "Trajectory",
-    "integrator_amplification", "FactorRegistry", "LinearRollout", "RolloutParams",
+    "integrator_amplification", "FactorRegistry", "LinearRollout", "NonlinearRollout", "RolloutParams",
 ]

@@ -324,8 +324,8 @@ class NonlinearSimulator:
                 scale = max(self.f_scale, float(np.linalg.norm(Ma)), float(np.linalg.norm(r_static - self._fg)))
                 if not np.isfinite(rn):
                     break
-                if rn <= self.rtol * scale:
-                    converged = True
+                if rn <= self.rtol * scale or (rn <= 1e3 * self.rtol * scale and rn > 0.5 * last):
+                    converged = True  # converged, or stalled at the round-off floor just above rtol
                     break
                 # a refactorization costs ~30 modified-Newton iterations: only when contraction is poor
                 if it > 1 and (rn > 0.7 * last or it >= 10) and not refreshed:

@@ -30,7 +30,7 @@ from .errors import SoftjaxError
 from .fem import FEModel, Material
 from .linalg import SparseSolver
 
-__all__ = ["RolloutParams", "LinearRollout", "FactorRegistry"]
+__all__ = ["RolloutParams", "LinearRollout", "NonlinearRollout", "FactorRegistry"]
 
 
 class RolloutParams(NamedTuple):
@@ -269,5 +269,141 @@ class LinearRollout:
             outs.append(ys.reshape(nchunks * c, *ys.shape[2:]))
         if rem:
             carry, ys = jax.lax.scan(step, carry, U[1 + nchunks * c :])
+            outs.append(ys)
+        return jnp.concatenate(outs, axis=0)
+
+
+class NonlinearRollout:
+    """Nonlinear full-order dynamics (eq. 1) as a differentiable JAX function of (E, nu, rho, alpha, beta, z(t)).
+
+    Starts at the static equilibrium under Z[0] (at rest, v = 0). Each step solves the implicit integrator
+    equation R(a1) = M a1 + D v1 + grad Pi(u1; z1) = 0 on the host by modified Newton (iteration matrix
+    S = M + g1 h D + b1 h^2 K0 factorized once, K0 = K(q0(E)) as in the damping). The step's VJP uses the
+    implicit function theorem: lambda = J^-1 a_bar with the exact step Jacobian J = M + g1 h D + b1 h^2 K(u1),
+    solved by S-preconditioned Richardson iterations (the same factorization, Hessian-vector products by
+    ``jax.jvp``), then ``jax.vjp`` of R for the parameter and input cotangents. States are checkpointed in chunks.
+    """
+
+    def __init__(self, model: FEModel, dt: float, integrator: str = "trapezoidal", *, gravity=None,
+                 rtol: float = 1e-9, adjoint_rtol: float = 1e-10, max_iter: int = 40, checkpoint: int = 25,
+                 solver: str = "auto"):
+        self.lin = LinearRollout(model, dt, integrator, gravity=gravity, checkpoint=checkpoint, solver=solver)
+        self.model, self.dt, self.coeffs = model, float(dt), self.lin.coeffs
+        self.rtol, self.adjoint_rtol, self.max_iter = rtol, adjoint_rtol, max_iter
+        self.checkpoint = checkpoint
+
+    def default_params(self) -> RolloutParams:
+        return self.lin.default_params()
+
+    def __call__(self, params: RolloutParams, Z):
+        lin, model = self.lin, self.model
+        p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
+        Z = jnp.asarray(Z, dtype=jnp.float64)
+        b0, b1, g0, g1 = self.coeffs
+        h = self.dt
+        c_d, c_k = g1 * h, b1 * h * h
+        mat = Material(p.young_modulus, p.poisson_ratio, p.density)
+        u_ref, K0, M, _ = lin.linearization(p)
+        D = p.alpha * M + p.beta * K0
+        S = M + c_d * D + c_k * K0
+        tok = lin._factorize(S)
+        g = lin.g
+        n = model.n
+        spmv = lin.spmv
+        registry = lin.registry
+        rtol, max_iter = self.rtol, self.max_iter
+        pattern = model.pattern
+
+        def R_fn(a1, u0, v0, a0, Mv, Dv, mat_, z1):
+            v1 = v0 + h * (g0 * a0 + g1 * a1)
+            u1 = u0 + h * v0 + h * h * (b0 * a0 + b1 * a1)
+            return spmv(Mv, a1) + spmv(Dv, v1) + model.residual(u1, mat_, z1, g)
+
+        def host_step(tok_, Mv, Dv, E, nu, rho, u0, v0, a0, z1):
+            import scipy.sparse as _sp
+
+            Mm = _sp.csr_matrix((np.asarray(Mv), pattern.indices, pattern.indptr), shape=(n, n))
+            Dm = _sp.csr_matrix((np.asarray(Dv), pattern.indices, pattern.indptr), shape=(n, n))
+            mt = Material(float(E), float(nu), float(rho))
+            zj, gj = jnp.asarray(z1), g
+            us = np.asarray(u0) + h * np.asarray(v0) + b0 * h * h * np.asarray(a0)
+            vs = np.asarray(v0) + g0 * h * np.asarray(a0)
+            a1 = -(b0 / b1) * np.asarray(a0)
+            fgv = np.asarray(model.gravity_force(mt, gj))
+            fg = float(np.linalg.norm(fgv)) or 1.0
+            last = np.inf
+            for _ in range(max_iter):
+                u1 = us + c_k * a1
+                v1 = vs + c_d * a1
+                r = np.asarray(model.residual(jnp.asarray(u1), mt, zj, gj))
+                Ma = Mm @ a1
+                Rv = Ma + Dm @ v1 + r
+                rn = float(np.linalg.norm(Rv))
+                tol = rtol * max(fg, float(np.linalg.norm(Ma)), float(np.linalg.norm(r + fgv)))
+                if rn <= tol or (rn <= 1e3 * tol and rn > 0.5 * last):  # converged, or at the round-off floor
+                    return a1
+                last = rn
+                a1 = a1 - registry.solve(tok_, Rv)
+            raise SoftjaxError(f"nonlinear rollout step did not converge in {max_iter} modified-Newton iterations")
+
+        @jax.custom_vjp
+        def step_a(u0, v0, a0, Mv, Dv, mat_, z1, S_, tok_):
+            return jax.pure_callback(host_step, jax.ShapeDtypeStruct((n,), jnp.float64), tok_, Mv, Dv,
+                                     mat_.young_modulus, mat_.poisson_ratio, mat_.density, u0, v0, a0, z1)
+
+        def fwd(u0, v0, a0, Mv, Dv, mat_, z1, S_, tok_):
+            a1 = step_a(u0, v0, a0, Mv, Dv, mat_, z1, S_, tok_)
+            return a1, (a1, u0, v0, a0, Mv, Dv, mat_, z1, S_, tok_)
+
+        def bwd(res, abar):
+            a1, u0, v0, a0, Mv, Dv, mat_, z1, S_, tok_ = res
+
+            def J(x):  # exact step Jacobian dR/da1 (symmetric)
+                return jax.jvp(lambda aa: R_fn(aa, u0, v0, a0, Mv, Dv, mat_, z1), (a1,), (x,))[1]
+
+            S_sg = jax.lax.stop_gradient(S_)
+            lam0 = lin._solve(S_sg, tok_, abar)
+            bn = jnp.linalg.norm(abar) + 1e-300
+
+            def cond(c):
+                lam, r, k = c
+                return (jnp.linalg.norm(r) > self.adjoint_rtol * bn) & (k < 50)
+
+            def body(c):
+                lam, r, k = c
+                lam = lam + lin._solve(S_sg, tok_, r)
+                return lam, abar - J(lam), k + 1
+
+            lam, _, _ = jax.lax.while_loop(cond, body, (lam0, abar - J(lam0), 0))
+            _, vjp = jax.vjp(lambda *xs: R_fn(a1, *xs), u0, v0, a0, Mv, Dv, mat_, z1)
+            cots = jax.tree_util.tree_map(lambda c: -c, vjp(lam))
+            return (*cots, jnp.zeros_like(S_), None)  # S only preconditions: no derivative
+
+        step_a.defvjp(fwd, bwd)
+
+        u_init = lin._u0(mat, Z[0], g)  # equilibrium under the first pressures
+
+        def step(carry, z1):
+            u0, v0, a0 = carry
+            a1 = step_a(u0, v0, a0, M, D, mat, z1, S, tok)
+            v1 = v0 + h * (g0 * a0 + g1 * a1)
+            u1 = u0 + h * v0 + h * h * (b0 * a0 + b1 * a1)
+            return (u1, v1, a1), model.marker_positions(u1)
+
+        T = Z.shape[0] - 1
+        c = max(1, min(self.checkpoint, T))
+        nchunks, rem = divmod(T, c)
+
+        @jax.checkpoint
+        def chunk(carry, zs):
+            return jax.lax.scan(step, carry, zs)
+
+        carry = (u_init, jnp.zeros(n), jnp.zeros(n))
+        outs = [model.marker_positions(u_init)[None]]
+        if nchunks:
+            carry, ys = jax.lax.scan(chunk, carry, Z[1 : 1 + nchunks * c].reshape(nchunks, c, -1))
+            outs.append(ys.reshape(nchunks * c, *ys.shape[2:]))
+        if rem:
+            carry, ys = jax.lax.scan(step, carry, Z[1 + nchunks * c :])
             outs.append(ys)
         return jnp.concatenate(outs, axis=0)

@@ -76,3 +76,36 @@ def test_state_snapshots_match_host_simulator(setup, arm_model, arm_gravity):
     assert snaps["displacement"].shape == (6, arm_model.n)
     np.testing.assert_allclose(snaps["displacement"], tr.states_u - base, atol=1e-12)
     np.testing.assert_allclose(snaps["velocity"], tr.states_v, atol=1e-9)
+
+
+def test_nonlinear_rollout_matches_simulator_and_gradients(arm_model, arm_robot, arm_gravity):
+    from softjax.dynamics import NonlinearSimulator
+    from softjax.rollout import NonlinearRollout
+
+    ro = NonlinearRollout(arm_model, 0.01, checkpoint=10)
+    p = ro.default_params()
+    sched = PressureSchedule.from_dict([0.0, 0.05, 0.15], {"cavity_1": [20e3, 0.0, 10e3]}, arm_robot.actuator_names)
+    Z = jnp.asarray(sched.sample(np.arange(21) * 0.01))
+    Y = np.asarray(ro(p, Z))
+    tr = NonlinearSimulator(arm_model, 0.01, reference_u=arm_gravity.u, rtol=1e-9).run(sched, 0.2)
+    assert np.abs(Y - tr.markers).max() < 1e-10
+    target = Y + 1e-3
+
+    @jax.jit
+    def loss(q, Z_):
+        return jnp.sum((ro(q, Z_) - target) ** 2)
+
+    g, gZ = jax.grad(loss, argnums=(0, 1))(p, Z)
+    for i, name in enumerate(p._fields):
+        if name == "poisson_ratio":
+            continue
+        h = (1e-2 if name in ("alpha", "beta") else 1e-3) * p[i]
+        up, dn = list(p), list(p)
+        up[i] += h
+        dn[i] -= h
+        fd = (float(loss(RolloutParams(*up), Z)) - float(loss(RolloutParams(*dn), Z))) / (2 * h)
+        assert abs(float(g[i]) - fd) <= 1e-4 * abs(fd), name
+    e = np.zeros(Z.shape)
+    e[8:, 0] = 1.0
+    fd = (float(loss(p, Z + 20.0 * e)) - float(loss(p, Z - 20.0 * e))) / 40.0
+    assert abs(float(jnp.sum(gZ * e)) - fd) <= 1e-4 * abs(fd)
