@@ -173,6 +173,37 @@ def cmd_reproduce(args):
     return 0
 
 
+def cmd_snapshots(args):
+    from . import snapshots as sn  # before JAX starts its backend (CPU worker pool, see softjax.snapshots)
+    from .errors import SoftjaxError
+
+    if args.coordinator or args.num_processes:
+        if not (args.coordinator and args.num_processes and args.process_id is not None):
+            raise SoftjaxError("multi-host runs need --coordinator HOST:PORT, --num-processes P and --process-id K")
+        import jax
+
+        try:
+            jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                       process_id=args.process_id)
+        except Exception as exc:  # unreachable coordinator, bad id, backend already started
+            raise SoftjaxError(f"jax.distributed.initialize failed: {str(exc).splitlines()[0] if str(exc) else exc!r}")
+    spec = args.combinations.strip()
+    if not (spec in ("all", "single", "shaking") or spec.isdigit() or spec.startswith("random:")):
+        raise SoftjaxError(f"--combinations must be all, single, shaking, a number N or random:N, got {spec!r}")
+    t0 = time.perf_counter()
+    path = sn.generate_snapshots(
+        args.robot, spec, amplitude=sn.parse_pressure_value(args.amplitude), duration=args.duration, dt=args.dt,
+        out=args.out, quantities=args.quantity, stride=args.stride, model=args.model, batch_size=args.batch,
+        integrator=args.integrator, progress=not args.quiet, seed=args.seed, overwrite=args.overwrite)
+    with sn.SnapshotFile(path) as f:
+        qs, n, cols, done = f.quantities, f.f[f.quantities[0]].shape[0], f.f[f.quantities[0]].shape[1], f.done
+        devices = f.attrs.get("devices")
+    where = f" on {devices} device(s)" if devices and args.model == "linear" else ""
+    print(f"wrote {path}: {', '.join(qs)} snapshots (n={n}) x {cols} columns, {int(done.sum())}/{done.size} "
+          f"schedules done, {args.model} model{where} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="softjax", description=__doc__.splitlines()[0])
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -219,6 +250,29 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("snapshots", help="batch snapshots of the full-order model for POD (HDF5, resumable)")
+    s.add_argument("robot", help="robot TOML")
+    s.add_argument("--combinations", required=True, metavar="all|single|shaking|N",
+                   help="schedule set: all on/off combinations, each actuator alone, shaking triangles, "
+                        "N random combinations (or random:N piecewise-constant schedules)")
+    s.add_argument("--amplitude", required=True, metavar="PA", help="pressure in Pa (or with unit: 30kPa)")
+    s.add_argument("--duration", type=float, required=True, help="s")
+    s.add_argument("--dt", type=float, required=True, help="time step in s")
+    s.add_argument("--model", default="linear", choices=["linear", "nonlinear"])
+    s.add_argument("--quantity", default="acceleration", help="comma-separated: acceleration,velocity,displacement")
+    s.add_argument("--stride", type=int, default=1, help="keep every K-th step")
+    s.add_argument("--batch", type=int, default=None, help="schedules per jitted call (multiple of the devices)")
+    s.add_argument("--integrator", default="trapezoidal", choices=["trapezoidal", "backward-euler"])
+    s.add_argument("--seed", type=int, default=0, help="seed of the random sets")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing file of a different job")
+    s.add_argument("--out", required=True, help="HDF5 file (per process: NAME.p{k}.h5)")
+    s.add_argument("--coordinator", default=None, help="multi-host: jax.distributed coordinator HOST:PORT")
+    s.add_argument("--num-processes", type=int, default=None, help="multi-host: number of processes")
+    s.add_argument("--process-id", type=int, default=None, help="multi-host: this process's index")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    s.set_defaults(func=cmd_snapshots)
 
     s = sub.add_parser("mesh", help="generate meshes (needs gmsh: pip install 'softjax[mesh]')")
     msub = s.add_subparsers(dest="what", required=True)

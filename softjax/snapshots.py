@@ -1,0 +1,1147 @@
+"""Batch snapshot generation for POD (paper eq. 13; the snapshot stage of SOFA's ModelOrderReduction).
+
+For a set of actuation schedules z(t), the full-order model is simulated and the state is stored every
+``stride`` steps as the columns of snapshot matrices S = [s_1 ... s_N] (one per quantity: acceleration by
+default, velocity, displacement d = q - q0), which a later POD reduces (S = U Sigma V^T).
+
+Schedule sets (:func:`schedule_set`): ``"all"`` on/off combinations of the m actuators (2^m), ``"single"``
+(each actuator alone), an integer N (N distinct random non-empty combinations, seeded), ``"shaking"`` (each
+actuator ramped 0 -> amplitude -> 0 as a triangle over the duration, one at a time: SOFA MOR's "shaking"
+animation) and ``"random:N"`` (N random piecewise-constant schedules, seeded). The on/off sets step from 0 Pa
+to ``amplitude`` at t = dt and hold it, so every snapshot is a transient from the rest equilibrium (under
+gravity). Amplitudes above an actuator's ``max_pressure`` are clipped (one warning).
+
+Linear model (default): :class:`softjax.rollout.LinearRollout` ``.states(params, Z, stride=k)`` under
+``jax.vmap`` over schedules (its CHOLMOD callback receives the whole batch: one multi-right-hand-side solve per
+step), jitted once per batch shape (the last batch is padded with zero schedules), with the batch axis split
+over all local devices (``jax.sharding.Mesh`` with axis ``"batch"``, inputs placed with
+``NamedSharding(mesh, PartitionSpec("batch"))``, the body under ``jax.shard_map`` so that every device calls
+the sparse solver on its own shard). Three changes to the plain call (1.7x faster on one device, and what
+lets device shards overlap at all; measured 1 vs 2 devices: ``bench/bench_snapshots.py``):
+
+* the linearization (q0(E), K, M, H) is computed once per job and passed to the jitted batch function as an
+  argument (the plain ``states`` call re-solves the equilibrium and re-assembles K in every call);
+* the sparse solves go through CHOLMOD by ``ctypes``, which releases the GIL, so the solves of the device shards
+  run in parallel (scikit-sparse's ``solve_A`` holds the GIL: two threads were no faster than one);
+* the stiffness/damping products use the 3x3 node-block structure of the pattern with a ``jax.vmap`` rule that
+  multiplies the whole batch at once, batch as the minor axis (``custom_vmap``): ~6x faster than the CSR
+  ``segment_sum`` under vmap on the arm, identical up to summation order.
+
+``fast=False`` runs ``LinearRollout.states`` as it is (the code path of a direct call), for comparison.
+
+XLA:CPU runs a host callback on a worker of the client's thread pool (size = cores, or ``PJRT_NPROC``). When
+every worker is inside a callback (forced host devices >= cores), the copy of a large callback operand has no
+thread left and the program deadlocks. Importing this module before JAX starts its backend sets
+``PJRT_NPROC = devices + 1`` in that case; a backend started earlier with too few workers is used with fewer
+devices (warning).
+
+Nonlinear model (``model="nonlinear"``): :class:`softjax.dynamics.NonlinearSimulator` per schedule (no vmap);
+velocity and displacement u - u_ref (u_ref: gravity equilibrium at z = 0, the linearization point of the linear
+model) from the stored states; the acceleration is *recomputed* from the equation of motion at each stored state,
+a = -M^-1 (D v + grad Pi(u; z(t), g)), i.e. the acceleration consistent with the converged step (to the Newton
+tolerance), independent of the stride (no finite differences).
+
+Storage (HDF5 via h5py, SI units, float64): one dataset per quantity of shape (n, N_snapshots), chunked by blocks
+of columns and allocated at creation; ``schedule_index`` (N_snapshots,) global schedule index of each column,
+``time_s`` (N_snapshots,), ``free_dofs`` (n,), the schedules' pressure tables under ``schedules/`` (times,
+values, offsets, names, interpolation, global index), per-schedule ``done`` (bool), ``run_id`` and
+``finished_at``; attributes robot, dt, duration, steps, stride, model, integrator, quantities, units,
+params, softjax version, process share. Columns of schedule j are ``[j*S, (j+1)*S)`` with S = steps // stride.
+Snapshots stream to disk batch by batch (memory: one batch), ``done`` is flushed after every batch: rerunning
+the same job resumes (schedules done are skipped, none recomputed); a different job on an existing file is an
+error unless ``overwrite=True``.
+
+Multi-host: start one process per machine (or per group of devices) and call, before anything else in JAX::
+
+    jax.distributed.initialize(coordinator_address="host0:1234", num_processes=P, process_id=k)
+    generate_snapshots(robot, "all", amplitude=30e3, duration=1.0, dt=0.01, out="snaps.h5")
+
+Each process takes the contiguous share ``k`` of the schedules (``process_index``/``process_count`` default to
+``jax.process_index()``/``jax.process_count()``), shards it over its local devices and writes its own file
+``snaps.p{k}.h5`` (no cross-host communication during the run); :func:`merge_snapshot_files` joins the shares
+into one file. From the command line: ``softjax snapshots ... --coordinator host0:1234 --num-processes P
+--process-id k``. The share logic also works without ``jax.distributed`` (pass the two numbers by hand).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+import itertools
+import json
+import logging
+import math
+import os
+import re
+import threading
+import time
+import warnings
+from pathlib import Path
+
+
+def _configure_cpu_pool():
+    """Before JAX's backend starts: make sure the XLA:CPU thread pool has a worker left when every forced host
+    device sits in a host callback (see the module docstring). Returns the pool size if known."""
+    try:
+        from jax._src import xla_bridge
+
+        started = xla_bridge.backends_are_initialized()
+    except Exception:  # pragma: no cover - private API moved
+        started = True
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cpus = os.cpu_count() or 1
+    env = os.environ.get("PJRT_NPROC") or os.environ.get("NPROC")
+    if started:
+        return None
+    if env:
+        return int(env) if env.isdigit() else None
+    m = re.search(r"--xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
+    forced = int(m.group(1)) if m else 1
+    if forced >= cpus:
+        os.environ["PJRT_NPROC"] = str(forced + 1)
+        return forced + 1
+    return cpus
+
+
+_CPU_POOL = _configure_cpu_pool()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+
+from .errors import FactorizationError, SoftjaxError  # noqa: E402
+from .schedule import PRESSURE_UNITS, PressureSchedule  # noqa: E402
+
+__all__ = [
+    "QUANTITIES", "UNITS", "schedule_set", "parse_pressure_value", "generate_snapshots", "load_snapshots",
+    "SnapshotFile", "merge_snapshot_files", "process_share", "process_file",
+]
+
+log = logging.getLogger("softjax.snapshots")
+
+QUANTITIES = ("acceleration", "velocity", "displacement")
+UNITS = {"acceleration": "m/s^2", "velocity": "m/s", "displacement": "m", "time_s": "s", "pressure": "Pa",
+         "dt": "s", "duration": "s"}
+FORMAT = "softjax-snapshots"
+FORMAT_VERSION = 1
+#: attributes that identify a job: a rerun must match all of them (and the schedule tables and free_dofs)
+_IDENTITY = ("format", "format_version", "robot", "n", "m", "actuator_names", "dt", "duration", "steps", "stride",
+             "snapshots_per_schedule", "model", "integrator", "quantities", "params", "gravity", "n_schedules_total",
+             "process_index", "process_count")
+
+
+# ---------------------------------------------------------------------------------------------------- schedules
+def parse_pressure_value(text) -> float:
+    """'30000' (Pa) or with a unit: '30kPa', '300mbar', '0.3bar', '30000Pa' -> Pa."""
+    if isinstance(text, (int, float)):
+        return float(text)
+    m = re.fullmatch(r"\s*([-+0-9.eE]+)\s*([A-Za-z]*)\s*", str(text))
+    units = {k.lower(): v for k, v in PRESSURE_UNITS.items()}
+    if not m or (m.group(2) and m.group(2).lower() not in units):
+        raise SoftjaxError(f"cannot parse pressure {text!r} (a number in Pa, or with a unit: 30kPa, 300mbar, 0.3bar)")
+    try:
+        value = float(m.group(1))
+    except ValueError:
+        raise SoftjaxError(f"cannot parse pressure {text!r}") from None
+    return value * units[m.group(2).lower() or "pa"]
+
+
+def _step_schedule(mask, amplitude, dt, names, source):
+    v = np.zeros((2, len(names)))
+    v[1] = amplitude * np.asarray(mask, dtype=np.float64)
+    return PressureSchedule(np.array([0.0, dt]), v, tuple(names), "zoh", source)
+
+
+def _bits(c, m):
+    return "".join("1" if (c >> j) & 1 else "0" for j in range(m))
+
+
+def _random_combinations(m, count, seed):
+    total = 2**m - 1  # non-empty combinations
+    if count > total:
+        raise SoftjaxError(f"{count} random combinations requested, but {m} actuators have only {total} "
+                           "non-empty on/off combinations")
+    rng = np.random.default_rng(seed)
+    if m <= 24:
+        picks = rng.choice(total, size=count, replace=False) + 1
+    else:  # rejection sampling without materializing 2^m
+        seen: set = set()
+        while len(seen) < count:
+            seen.add(int(rng.integers(1, 2**m)))
+        picks = np.fromiter(seen, dtype=object)
+    return sorted(int(c) for c in picks)
+
+
+def schedule_set(kind, actuator_names, *, amplitude, dt, duration=None, count=None, seed=0, max_pressures=None,
+                 hold=None) -> list:
+    """Named schedules ``[(name, PressureSchedule), ...]`` of a standard set (pressures in Pa, times in s).
+
+    ``kind``: ``"all"`` (2^m on/off combinations, the all-off one included), ``"single"`` (m), an int or digit
+    string N (N distinct random non-empty combinations), ``"shaking"`` (m triangles 0 -> amplitude -> 0 over
+    ``duration``), ``"random"`` with ``count`` N (or ``("random", N)``/``"random:N"``: piecewise-constant, levels
+    uniform in [0, amplitude] per actuator, switching every ``hold`` s, default duration/10). On/off sets step
+    to ``amplitude`` at t = dt and hold it. ``seed`` makes N and random sets reproducible. Values above
+    ``max_pressures`` are clipped with one warning.
+    """
+    names = tuple(actuator_names)
+    m = len(names)
+    if m == 0:
+        raise SoftjaxError("the robot has no actuators: no schedules to generate")
+    amplitude = float(amplitude)
+    if not (math.isfinite(amplitude) and amplitude > 0):
+        raise SoftjaxError(f"amplitude must be > 0 Pa, got {amplitude}")
+    if not (dt > 0 and math.isfinite(dt)):
+        raise SoftjaxError(f"time step must be > 0 s, got {dt}")
+    if isinstance(kind, tuple):
+        kind, count = kind
+    if isinstance(kind, str):
+        k = kind.strip().lower()
+        if re.fullmatch(r"\d+", k):
+            kind = int(k)
+        elif k.startswith("random:"):
+            kind, count = "random", k.split(":", 1)[1]
+        else:
+            kind = k
+    out = []
+    if isinstance(kind, (int, np.integer)) and not isinstance(kind, bool):
+        for c in _random_combinations(m, int(kind), seed):
+            out.append((f"combo_{_bits(c, m)}", _step_schedule([(c >> j) & 1 for j in range(m)], amplitude, dt,
+                                                                names, f"combination {_bits(c, m)}")))
+    elif kind == "all":
+        if m > 20:
+            raise SoftjaxError(f"'all' would be 2^{m} schedules; use a number of random combinations instead")
+        for c in range(2**m):
+            out.append((f"combo_{_bits(c, m)}", _step_schedule([(c >> j) & 1 for j in range(m)], amplitude, dt,
+                                                                names, f"combination {_bits(c, m)}")))
+    elif kind == "single":
+        for j in range(m):
+            out.append((f"single_{names[j]}", _step_schedule(np.eye(m)[j], amplitude, dt, names, f"single {names[j]}")))
+    elif kind == "shaking":
+        if duration is None or not duration > 0:
+            raise SoftjaxError("'shaking' schedules need a duration > 0 s")
+        for j in range(m):
+            v = np.zeros((3, m))
+            v[1, j] = amplitude
+            out.append((f"shaking_{names[j]}", PressureSchedule(np.array([0.0, duration / 2, duration]), v, names,
+                                                                 "linear", f"shaking {names[j]}")))
+    elif kind == "random":
+        try:
+            count = int(count)
+        except (TypeError, ValueError):
+            raise SoftjaxError(f"'random' schedules need a count N (random:N), got {count!r}") from None
+        if count < 1:
+            raise SoftjaxError(f"'random' schedules need a count N >= 1, got {count}")
+        if duration is None or not duration > 0:
+            raise SoftjaxError("'random' schedules need a duration > 0 s")
+        hold = dt * max(1, round((duration / 10 if hold is None else hold) / dt))
+        times = np.concatenate([[0.0], np.arange(dt, duration - 1e-12 * duration, hold)])
+        rng = np.random.default_rng(seed)
+        for i in range(count):
+            v = rng.uniform(0.0, amplitude, size=(times.size, m))
+            v[0] = 0.0
+            out.append((f"random_{i:05d}", PressureSchedule(times, v, names, "zoh", f"random schedule {i}")))
+    else:
+        raise SoftjaxError(f"unknown schedule set {kind!r}; use all, single, shaking, random:N or a number N")
+    if max_pressures is not None:
+        mx = np.asarray(max_pressures, dtype=np.float64).reshape(-1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # PressureSchedule.clipped warns per schedule: once for the set below
+            out = [(n_, s.clipped(mx)) for n_, s in out]
+        over = [names[j] for j in range(m) if amplitude > mx[j]]
+        if over:
+            warnings.warn(f"schedule set {kind!r}: amplitude {amplitude:g} Pa is above max_pressure of "
+                          f"{', '.join(over)}; clipped to max_pressure", stacklevel=2)
+    return out
+
+
+def _normalize_schedules(schedules, names, *, amplitude, dt, duration, seed, max_pressures):
+    """(names, PressureSchedules, description) from a set spec or a sequence of schedules."""
+    if isinstance(schedules, (str, int, np.integer, tuple)) and not (
+            isinstance(schedules, tuple) and schedules and isinstance(schedules[0], (PressureSchedule, tuple))):
+        if amplitude is None:
+            raise SoftjaxError(f"schedule set {schedules!r} needs an amplitude (Pa)")
+        pairs = schedule_set(schedules, names, amplitude=amplitude, dt=dt, duration=duration, seed=seed,
+                             max_pressures=max_pressures)
+        desc = f"{schedules} amplitude={float(amplitude):g}Pa seed={seed}"
+    else:
+        pairs = []
+        for i, s in enumerate(schedules):
+            if isinstance(s, tuple):
+                name, s = s
+            else:
+                name = f"schedule_{i:05d}"
+            if not isinstance(s, PressureSchedule):
+                raise SoftjaxError(f"schedule {i} is not a softjax.PressureSchedule")
+            pairs.append((str(name), s))
+        desc = "user"
+    if not pairs:
+        raise SoftjaxError("no schedules given")
+    for name, s in pairs:
+        if tuple(s.actuator_names) != tuple(names):
+            raise SoftjaxError(f"schedule {name!r} has actuators {list(s.actuator_names)}, the model {list(names)}")
+    return [p[0] for p in pairs], [p[1] for p in pairs], desc
+
+
+def process_share(n_items: int, process_index: int, process_count: int) -> np.ndarray:
+    """Global indices of process ``process_index``'s contiguous share of ``n_items`` (``np.array_split`` order)."""
+    if process_count < 1 or not (0 <= process_index < process_count):
+        raise SoftjaxError(f"process index {process_index} out of range for {process_count} processes")
+    return np.array_split(np.arange(n_items), process_count)[process_index]
+
+
+def process_file(out, process_index: int, process_count: int) -> Path:
+    """``snaps.h5`` for one process, ``snaps.p{k}.h5`` for process k of several."""
+    out = Path(out)
+    if process_count <= 1:
+        return out
+    return out.with_name(f"{out.stem}.p{process_index}{out.suffix or '.h5'}")
+
+
+# ---------------------------------------------------------------------------------------------------- CHOLMOD, GIL-free
+class _CSparse(ctypes.Structure):
+    _fields_ = [("nrow", ctypes.c_size_t), ("ncol", ctypes.c_size_t), ("nzmax", ctypes.c_size_t),
+                ("p", ctypes.c_void_p), ("i", ctypes.c_void_p), ("nz", ctypes.c_void_p), ("x", ctypes.c_void_p),
+                ("z", ctypes.c_void_p), ("stype", ctypes.c_int), ("itype", ctypes.c_int), ("xtype", ctypes.c_int),
+                ("dtype", ctypes.c_int), ("sorted", ctypes.c_int), ("packed", ctypes.c_int)]
+
+
+class _CDense(ctypes.Structure):
+    _fields_ = [("nrow", ctypes.c_size_t), ("ncol", ctypes.c_size_t), ("nzmax", ctypes.c_size_t),
+                ("d", ctypes.c_size_t), ("x", ctypes.c_void_p), ("z", ctypes.c_void_p), ("xtype", ctypes.c_int),
+                ("dtype", ctypes.c_int)]
+
+
+class _CFactorHead(ctypes.Structure):  # the first fields of cholmod_factor (stable across CHOLMOD versions)
+    _fields_ = [("n", ctypes.c_size_t), ("minor", ctypes.c_size_t)]
+
+
+_CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 1, 0, 0
+_COMMON_BYTES = 1 << 16  # cholmod_common is ~2.7 kB in CHOLMOD 3; generous for later versions
+_cholmod_lib = None
+_cholmod_tls = threading.local()
+
+
+def _cholmod():
+    """libcholmod through ctypes (foreign calls release the GIL), or None if it cannot be loaded."""
+    global _cholmod_lib
+    if _cholmod_lib is None:
+        _cholmod_lib = False
+        if os.environ.get("SOFTJAX_NOGIL_CHOLMOD", "1") != "0":
+            try:
+                name = ctypes.util.find_library("cholmod") or "libcholmod.so"
+                lib = ctypes.CDLL(name)
+                vp, P = ctypes.c_void_p, ctypes.POINTER
+                lib.cholmod_start.argtypes = [vp]
+                lib.cholmod_analyze.argtypes = [P(_CSparse), vp]
+                lib.cholmod_analyze.restype = vp
+                lib.cholmod_factorize.argtypes = [P(_CSparse), vp, vp]
+                lib.cholmod_solve.argtypes = [ctypes.c_int, vp, P(_CDense), vp]
+                lib.cholmod_solve.restype = P(_CDense)
+                lib.cholmod_free_dense.argtypes = [P(P(_CDense)), vp]
+                lib.cholmod_free_factor.argtypes = [P(vp), vp]
+                _cholmod_lib = lib
+            except (OSError, AttributeError):
+                _cholmod_lib = False
+    return _cholmod_lib or None
+
+
+def _common():
+    """A cholmod_common per thread (CHOLMOD's workspace and statistics are not thread-safe)."""
+    c = getattr(_cholmod_tls, "common", None)
+    if c is None:
+        c = ctypes.create_string_buffer(_COMMON_BYTES)
+        _cholmod().cholmod_start(c)
+        _cholmod_tls.common = c
+    return c
+
+
+class _NoGilFactor:
+    """A CHOLMOD LL^T factor owned through ctypes; ``solve`` releases the GIL for the whole solve."""
+
+    def __init__(self, A: sp.csc_matrix):
+        lib = _cholmod()
+        A = sp.csc_matrix(A)
+        A.sort_indices()
+        self.n = A.shape[0]
+        self._keep = (np.ascontiguousarray(A.indptr, dtype=np.int32), np.ascontiguousarray(A.indices, dtype=np.int32),
+                      np.ascontiguousarray(A.data, dtype=np.float64))
+        p, i, x = self._keep
+        # stype = 1: the upper triangle is used (the pattern stores both)
+        s = _CSparse(self.n, self.n, x.size, p.ctypes.data, i.ctypes.data, None, x.ctypes.data, None, 1, 0,
+                     _CHOLMOD_REAL, _CHOLMOD_DOUBLE, 1, 1)
+        c = _common()
+        self._L = lib.cholmod_analyze(ctypes.byref(s), c)
+        if not self._L:
+            raise FactorizationError("CHOLMOD analysis failed")
+        from .linalg import _factor_threads
+
+        with _factor_threads():
+            lib.cholmod_factorize(ctypes.byref(s), self._L, c)
+        self._keep = None
+        if _CFactorHead.from_address(self._L).minor < self.n:
+            self._free()
+            raise FactorizationError("CHOLMOD LL^T failed (matrix not positive definite)")
+
+    def _free(self):
+        lib = _cholmod()
+        if getattr(self, "_L", None) and lib is not None:
+            L = ctypes.c_void_p(self._L)
+            lib.cholmod_free_factor(ctypes.byref(L), _common())
+            self._L = None
+
+    def __del__(self):
+        try:
+            self._free()
+        except Exception:  # pragma: no cover - interpreter shutdown
+            pass
+
+    def solve(self, b):
+        lib = _cholmod()
+        b = np.asarray(b, dtype=np.float64)
+        B = np.asfortranarray(b.reshape(self.n, -1))
+        k = B.shape[1]
+        d = _CDense(self.n, k, self.n * k, self.n, B.ctypes.data, None, _CHOLMOD_REAL, _CHOLMOD_DOUBLE)
+        c = _common()
+        X = lib.cholmod_solve(_CHOLMOD_A, self._L, ctypes.byref(d), c)
+        if not X:
+            raise FactorizationError("CHOLMOD solve failed")
+        try:
+            view = np.ctypeslib.as_array(ctypes.cast(X.contents.x, ctypes.POINTER(ctypes.c_double)), shape=(k, self.n))
+            out = view.T.copy()
+        finally:
+            lib.cholmod_free_dense(ctypes.byref(X), c)
+        return out.reshape(b.shape)
+
+
+class NoGilSolver:
+    """Drop-in for :class:`softjax.linalg.SparseSolver` whose factorizations solve without holding the GIL
+    (CHOLMOD through ctypes); matrices that are not positive definite fall back to ``SparseSolver``."""
+
+    method = "cholmod-ctypes"
+
+    def __init__(self):
+        from .linalg import SparseSolver
+
+        self._fallback = SparseSolver("auto")
+
+    @staticmethod
+    def available() -> bool:
+        return _cholmod() is not None
+
+    def factorize(self, A, *, positive_definite: bool = False):
+        from .linalg import Factorization
+
+        try:
+            f = _NoGilFactor(A)
+        except FactorizationError:
+            return self._fallback.factorize(A, positive_definite=positive_definite)
+        return Factorization(self.method, f.solve, f.n)
+
+
+# ---------------------------------------------------------------------------------------------------- batched rollout
+def _block_structure(pattern):
+    """(perm, block_rows, block_cols) if the CSR pattern consists of full 3x3 node blocks, else None;
+    ``data[perm].reshape(-1, 3, 3)`` are the blocks sorted by (block row, block column)."""
+    n = pattern.n
+    if n % 3:
+        return None
+    rows = np.repeat(np.arange(n), np.diff(pattern.indptr))
+    cols = np.asarray(pattern.indices)
+    nb = n // 3
+    key = (rows // 3).astype(np.int64) * nb + cols // 3
+    blocks, inv = np.unique(key, return_inverse=True)
+    if blocks.size * 9 != cols.size:
+        return None
+    pos = inv * 9 + (rows % 3) * 3 + cols % 3
+    perm = np.full(pos.size, -1, dtype=np.int64)
+    perm[pos] = np.arange(pos.size)
+    if np.any(perm < 0):
+        return None
+    return (jnp.asarray(perm, dtype=jnp.int32), jnp.asarray(blocks // nb, dtype=jnp.int32),
+            jnp.asarray(blocks % nb, dtype=jnp.int32))
+
+
+def _block_spmv(blocks, n):
+    """y = A x for CSR values ``data`` of a 3x3-block pattern, with a batching rule that multiplies all vectors of
+    a ``jax.vmap`` batch at once with the batch as the minor axis: (n/3, 3, B) gathers and scatters of contiguous
+    rows, ~6x faster than the CSR ``segment_sum`` under vmap on the arm (B = 8) and free of tiny batched dots."""
+    from jax import custom_batching
+
+    perm, brow, bcol = blocks
+    nb = n // 3
+
+    def spmm(data, X):  # X (n, k) -> A X (n, k)
+        A = data[perm].reshape(-1, 3, 3)
+        k = X.shape[1]
+        XJ = X.reshape(nb, 3, k)[bcol]
+        Y = (A[:, :, 0, None] * XJ[:, None, 0, :] + A[:, :, 1, None] * XJ[:, None, 1, :]
+             + A[:, :, 2, None] * XJ[:, None, 2, :])
+        return jax.ops.segment_sum(Y, brow, num_segments=nb, indices_are_sorted=True).reshape(n, k)
+
+    @custom_batching.custom_vmap
+    def spmv(data, x):
+        return spmm(data, x[:, None])[:, 0]
+
+    @spmv.def_vmap
+    def _batched(axis_size, in_batched, data, x):
+        data_b, x_b = in_batched
+        if data_b:  # a batch of matrices: one at a time
+            xs = x if x_b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+            return jax.lax.map(lambda dx: spmm(dx[0], dx[1][:, None])[:, 0], (data, xs)), True
+        if not x_b:
+            return spmm(data, x[:, None])[:, 0], False
+        k = x.shape[0]
+        if k <= _SPMM_CHUNK:
+            return spmm(data, x.T).T, True
+        # XLA:CPU's gathers/scatters slow down ~3x per vector past ~12 vectors: loop over chunks of 8
+        pad = -k % _SPMM_CHUNK
+        xs = jnp.concatenate([x, jnp.zeros((pad, n), x.dtype)]) if pad else x
+        ys = jax.lax.map(lambda xc: spmm(data, xc.T).T, xs.reshape(-1, _SPMM_CHUNK, n))
+        return ys.reshape(-1, n)[:k], True
+
+    return spmv
+
+
+_SPMM_CHUNK = 8
+
+
+def _fast_rollout_class():
+    from .rollout import LinearRollout
+
+    class SnapshotRollout(LinearRollout):
+        """``LinearRollout`` with a fixed linearization (set during tracing), block SpMV and GIL-free solves."""
+
+        def __init__(self, model, dt, integrator="trapezoidal", *, fast=True):
+            super().__init__(model, dt, integrator)
+            self._fixed = None
+            blocks = _block_structure(model.pattern) if fast else None
+            self._block = _block_spmv(blocks, model.n) if blocks is not None else None
+            self.nogil = bool(fast and NoGilSolver.available())
+            if self.nogil:
+                self.registry._solver = NoGilSolver()
+
+        def linearization(self, params):
+            if self._fixed is not None:
+                return self._fixed
+            return super().linearization(params)
+
+        def spmv(self, data, x):
+            if self._block is None:
+                return super().spmv(data, x)
+            return self._block(data, x)
+
+    return SnapshotRollout
+
+
+_ROLLOUTS: dict = {}
+
+
+def _rollout_for(model, dt, integrator, params, fast):
+    """(SnapshotRollout, linearization or None), kept per model so that later jobs in the same process skip the
+    equilibrium solve and the factorizations (a small cache; entries die with their model)."""
+    import weakref
+
+    key = (id(model), float(dt), integrator, tuple(float(v) for v in params), bool(fast))
+    hit = _ROLLOUTS.get(key)
+    if hit is not None and hit[0]() is model:
+        return hit[1], hit[2]
+    ro = _fast_rollout_class()(model, dt, integrator, fast=fast)
+    lin = jax.block_until_ready(ro.linearization(params)) if fast else None
+    for k in [k for k, v in _ROLLOUTS.items() if v[0]() is None]:
+        _ROLLOUTS.pop(k)
+    while len(_ROLLOUTS) >= 4:
+        _ROLLOUTS.pop(next(iter(_ROLLOUTS)))
+    _ROLLOUTS[key] = (weakref.ref(model), ro, lin)
+    return ro, lin
+
+
+def _local_mesh():
+    from jax.sharding import Mesh
+
+    devices = list(jax.local_devices())
+    pool = _CPU_POOL
+    if pool is None:
+        env = os.environ.get("PJRT_NPROC") or os.environ.get("NPROC")
+        try:
+            pool = int(env) if env else len(os.sched_getaffinity(0))
+        except (ValueError, AttributeError):
+            pool = os.cpu_count() or 1
+    if devices and devices[0].platform == "cpu" and len(devices) >= pool > 1:
+        keep = pool - 1
+        warnings.warn(f"{len(devices)} CPU devices but XLA:CPU has {pool} worker threads: host callbacks of all "
+                      f"devices at once can deadlock; using {keep} device(s). Set PJRT_NPROC={len(devices) + 1} "
+                      "before JAX starts (or import softjax.snapshots first).", stacklevel=3)
+        devices = devices[:keep]
+    return Mesh(np.array(devices), ("batch",))
+
+
+class _LinearBatches:
+    """Jitted, device-sharded batch function: Z (B, T+1, m) -> tuple of (B, S, n) per quantity."""
+
+    def __init__(self, model, dt, integrator, params, stride, quantities, batch_size, fast=True, n_todo=None):
+        from jax.sharding import NamedSharding, PartitionSpec as P
+
+        self.params = params
+        self.ro, self.lin = _rollout_for(model, dt, integrator, params, fast)
+        self.mesh = _local_mesh()
+        ndev = self.mesh.size
+        if batch_size is None:
+            batch_size = 8 * ndev
+        batch_size = int(batch_size)
+        if batch_size < 1:
+            raise SoftjaxError(f"batch size must be >= 1, got {batch_size}")
+        if batch_size % ndev:
+            new = -(-batch_size // ndev) * ndev
+            log.warning("batch size %d rounded up to %d (a multiple of the %d devices)", batch_size, new, ndev)
+            batch_size = new
+        if n_todo:  # no padding beyond what the job needs
+            batch_size = min(batch_size, -(-int(n_todo) // ndev) * ndev)
+        self.batch_size = batch_size
+        self.sharding = NamedSharding(self.mesh, P("batch"))
+        self.fast = fast
+        ro = self.ro
+
+        def body(lin, Z):
+            ro._fixed = lin
+            try:
+                out = jax.vmap(lambda z: ro.states(params, z, stride=stride))(Z)
+            finally:
+                ro._fixed = None
+            return tuple(out[q] for q in quantities)
+
+        if fast:
+            self._fn = jax.jit(jax.shard_map(body, mesh=self.mesh, in_specs=(P(), P("batch")), out_specs=P("batch")))
+        else:
+            self._fn = jax.jit(lambda Z: tuple(
+                jax.vmap(lambda z: ro.states(params, z, stride=stride))(Z)[q] for q in quantities),
+                in_shardings=self.sharding)
+
+    @property
+    def devices(self):
+        return int(self.mesh.size)
+
+    def __call__(self, Z):
+        Zd = jax.device_put(np.asarray(Z, dtype=np.float64), self.sharding)
+        out = self._fn(self.lin, Zd) if self.fast else self._fn(Zd)
+        return [np.asarray(o) for o in out]
+
+
+# ---------------------------------------------------------------------------------------------------- HDF5 file
+def _h5py():
+    try:
+        import h5py
+    except ImportError:  # pragma: no cover
+        raise SoftjaxError("snapshot files need h5py (pip install h5py)") from None
+    return h5py
+
+
+def _json(v):
+    return json.dumps(v, sort_keys=True)
+
+
+def _schedule_tables(schedules, m):
+    offsets = np.zeros(len(schedules) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([s.times.size for s in schedules])
+    times = np.concatenate([s.times for s in schedules]) if schedules else np.zeros(0)
+    values = np.concatenate([s.values for s in schedules], axis=0) if schedules else np.zeros((0, m))
+    interp = [s.interpolation for s in schedules]
+    return offsets, times, values, interp
+
+
+def _describe(v):
+    s = repr(v)
+    return s if len(s) <= 60 else s[:57] + "..."
+
+
+class _SnapshotWriter:
+    """Creates or reopens (resume) a snapshot file; writes schedules' columns and flushes ``done``."""
+
+    def __init__(self, path: Path, attrs: dict, arrays: dict, n: int, S: int, quantities, overwrite: bool):
+        h5py = _h5py()
+        self.path, self.S, self.n, self.quantities = path, S, n, tuple(quantities)
+        n_sched = arrays["schedules/index"].size
+        if path.exists() and not overwrite:
+            try:
+                f = h5py.File(path, "r+")
+            except OSError as exc:
+                raise SoftjaxError(f"{path} exists but cannot be opened as HDF5 ({exc}); pass overwrite=True "
+                                   "(--overwrite) or choose another output") from None
+            try:
+                self._check_same_job(f, attrs, arrays)
+            except BaseException:
+                f.close()
+                raise
+            self.f = f
+            self.resumed = True
+        else:
+            # build the skeleton under a temporary name: a file at ``path`` is always complete
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.name + ".part")
+            with h5py.File(tmp, "w") as f:
+                self._create(f, attrs, arrays, n, S, n_sched)
+            os.replace(tmp, path)
+            self.f = h5py.File(path, "r+")
+            self.resumed = False
+        self.run = int(self.f.attrs.get("runs", 0)) + 1
+        self.f.attrs["runs"] = self.run
+        self.f.flush()
+        self.done = np.asarray(self.f["done"][...], dtype=bool)
+
+    @staticmethod
+    def _check_same_job(f, attrs, arrays):
+        if f.attrs.get("format") != FORMAT:
+            raise SoftjaxError(f"{f.filename} is not a softjax snapshot file; pass overwrite=True (--overwrite) or "
+                               "choose another output")
+        for key in _IDENTITY:
+            old = f.attrs.get(key)
+            old = old.decode() if isinstance(old, bytes) else old
+            new = attrs[key]
+            same = (old == new) if not isinstance(new, float) else (old is not None and float(old) == new)
+            if not same:
+                raise SoftjaxError(
+                    f"{f.filename} holds a different snapshot job ({key}: file has {_describe(old)}, this run "
+                    f"{_describe(new)}); pass overwrite=True (--overwrite) or choose another output")
+        for key, new in arrays.items():
+            if key not in f:
+                raise SoftjaxError(f"{f.filename} lacks {key}: not a complete softjax snapshot file")
+            old = f[key][...]
+            if old.dtype.kind in "SO":
+                old = np.array([x.decode() if isinstance(x, bytes) else x for x in old.reshape(-1)]).reshape(old.shape)
+            if old.shape != np.shape(new) or not np.array_equal(old, new):
+                what = "pressure schedules" if key.startswith("schedules/") else key
+                raise SoftjaxError(f"{f.filename} holds a different snapshot job (its {what} differ from this run's); "
+                                   "pass overwrite=True (--overwrite) or choose another output")
+
+    def _create(self, f, attrs, arrays, n, S, n_sched):
+        h5py = _h5py()
+        for k, v in attrs.items():
+            f.attrs[k] = v
+        f.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        str_dt = h5py.string_dtype()
+        for key, v in arrays.items():
+            v = np.asarray(v)
+            if v.dtype.kind in "UO":
+                f.create_dataset(key, data=np.array(v, dtype=object), dtype=str_dt)
+            else:
+                f.create_dataset(key, data=v)
+        ncols = n_sched * S
+        # column blocks of ~1 MiB aligned with the schedules' column ranges
+        target = max(1, (1 << 20) // (8 * n))
+        cols_per_chunk = S * max(1, target // S) if S <= target else max(c for c in range(1, target + 1) if S % c == 0)
+        for q in self.quantities:
+            if ncols == 0:
+                d = f.create_dataset(q, shape=(n, 0), dtype="f8")
+            else:
+                dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+                # chunks allocated now: later writes touch raw data only (no metadata), safer if the job is killed
+                dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
+                d = f.create_dataset(q, shape=(n, ncols), dtype="f8", chunks=(n, min(cols_per_chunk, ncols)),
+                                     dcpl=dcpl, fill_time="never")
+            d.attrs["units"] = UNITS[q]
+        f.create_dataset("done", data=np.zeros(n_sched, dtype=bool))
+        f.create_dataset("run_id", data=np.zeros(n_sched, dtype=np.int32))
+        f.create_dataset("finished_at", data=np.full(n_sched, np.nan))
+        f["finished_at"].attrs["units"] = "s since the epoch"
+        f["time_s"].attrs["units"] = "s"
+        f["schedules/times"].attrs["units"] = "s"
+        f["schedules/values"].attrs["units"] = "Pa"
+        f.flush()
+
+    def write(self, local_indices, blocks: dict):
+        """``blocks[q]``: (len(local_indices), S, n) snapshots; writes columns, then marks done and flushes."""
+        for q in self.quantities:
+            d = self.f[q]
+            for r, j in enumerate(local_indices):
+                d[:, j * self.S:(j + 1) * self.S] = np.ascontiguousarray(blocks[q][r].T)
+        idx = np.asarray(sorted(local_indices))
+        now = time.time()
+        done, run_id, fin = self.f["done"], self.f["run_id"], self.f["finished_at"]
+        for j in idx:  # few per batch; plain element writes keep h5py's selection simple
+            done[j] = True
+            run_id[j] = self.run
+            fin[j] = now
+        self.done[idx] = True
+        self.f.flush()
+
+    def close(self):
+        if self.f:
+            self.f.close()
+            self.f = None
+
+
+class SnapshotFile:
+    """Reader of a snapshot file: ``with SnapshotFile(path) as s: S = s.array("acceleration")``."""
+
+    def __init__(self, path):
+        h5py = _h5py()
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise SoftjaxError(f"snapshot file not found: {self.path}")
+        try:
+            self.f = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise SoftjaxError(f"{self.path}: cannot open as HDF5 ({exc})") from None
+        if self.f.attrs.get("format") != FORMAT:
+            self.f.close()
+            raise SoftjaxError(f"{self.path} is not a softjax snapshot file")
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        self.f.close()
+
+    @property
+    def attrs(self) -> dict:
+        return {k: (v.decode() if isinstance(v, bytes) else v) for k, v in self.f.attrs.items()}
+
+    @property
+    def quantities(self) -> list:
+        return json.loads(self.f.attrs["quantities"])
+
+    @property
+    def snapshots_per_schedule(self) -> int:
+        return int(self.f.attrs["snapshots_per_schedule"])
+
+    @property
+    def n_schedules(self) -> int:
+        return int(self.f["done"].shape[0])
+
+    @property
+    def done(self) -> np.ndarray:
+        return np.asarray(self.f["done"][...], dtype=bool)
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.done.all())
+
+    @property
+    def schedule_index(self) -> np.ndarray:
+        return self.f["schedule_index"][...]
+
+    @property
+    def time_s(self) -> np.ndarray:
+        return self.f["time_s"][...]
+
+    @property
+    def free_dofs(self) -> np.ndarray:
+        return self.f["free_dofs"][...]
+
+    @functools.cached_property
+    def schedule_names(self) -> list:
+        return [x.decode() if isinstance(x, bytes) else str(x) for x in self.f["schedules/names"][...]]
+
+    @functools.cached_property
+    def _tables(self):
+        interp = [x.decode() if isinstance(x, bytes) else str(x) for x in self.f["schedules/interpolation"][...]]
+        return (self.f["schedules/offsets"][...], self.f["schedules/times"][...], self.f["schedules/values"][...],
+                interp, tuple(json.loads(self.f.attrs["actuator_names"])))
+
+    def schedule(self, j: int) -> PressureSchedule:
+        """The j-th schedule of this file (local index) as a PressureSchedule."""
+        off, times, values, interp, names = self._tables
+        return PressureSchedule(times[off[j]:off[j + 1]], values[off[j]:off[j + 1]], names, interp[j],
+                                self.schedule_names[j])
+
+    def columns(self, j: int) -> slice:
+        S = self.snapshots_per_schedule
+        return slice(j * S, (j + 1) * S)
+
+    def dataset(self, quantity: str):
+        if quantity not in self.f or quantity not in QUANTITIES:
+            raise SoftjaxError(f"{self.path} has no {quantity!r} snapshots (it has {', '.join(self.quantities)})")
+        return self.f[quantity]
+
+    def array(self, quantity: str = "acceleration", *, allow_incomplete: bool = False) -> np.ndarray:
+        """The (n, N) snapshot matrix; columns of schedules not done are an error unless ``allow_incomplete``."""
+        d = self.dataset(quantity)
+        if not allow_incomplete and not self.complete:
+            missing = int((~self.done).sum())
+            raise SoftjaxError(f"{self.path}: {missing} of {self.n_schedules} schedules are not done "
+                               "(rerun the same command to finish, or allow_incomplete=True)")
+        return d[...]
+
+
+def load_snapshots(path, quantity: str = "acceleration", *, lazy: bool = False, allow_incomplete: bool = False):
+    """Snapshot matrix (n, N) of ``quantity`` as a NumPy array, or with ``lazy=True`` the h5py dataset (the file
+    stays open while the dataset is referenced; slice it column block by column block for large files)."""
+    s = SnapshotFile(path)
+    if lazy:
+        d = s.dataset(quantity)
+        if not allow_incomplete and not s.complete:
+            s.close()
+            raise SoftjaxError(f"{path}: not all schedules are done")
+        return d
+    try:
+        return s.array(quantity, allow_incomplete=allow_incomplete)
+    finally:
+        s.close()
+
+
+# ---------------------------------------------------------------------------------------------------- main entry
+def _resolve_model(robot_or_model):
+    from .fem import FEModel
+    from .robot import Robot, load_robot
+
+    if isinstance(robot_or_model, (str, os.PathLike)):
+        robot = load_robot(robot_or_model)
+        return robot, FEModel.from_robot(robot)
+    if isinstance(robot_or_model, Robot):
+        return robot_or_model, FEModel.from_robot(robot_or_model)
+    if isinstance(robot_or_model, FEModel):
+        return getattr(robot_or_model, "robot", None), robot_or_model
+    raise SoftjaxError("expected a robot TOML path, a softjax.Robot or a softjax.FEModel")
+
+
+def _quantities(quantities):
+    if isinstance(quantities, str):
+        quantities = [q for q in quantities.split(",")]
+    qs = []
+    for q in quantities:
+        q = str(q).strip().lower()
+        if q not in QUANTITIES:
+            raise SoftjaxError(f"unknown quantity {q!r}; choose from {', '.join(QUANTITIES)}")
+        if q not in qs:
+            qs.append(q)
+    if not qs:
+        raise SoftjaxError("no quantity requested")
+    return tuple(qs)
+
+
+def _batches(items, size):
+    it = iter(items)
+    while True:
+        chunk = list(itertools.islice(it, size))
+        if not chunk:
+            return
+        yield chunk
+
+
+def _progress(total, initial, enabled):
+    if not enabled:
+        return None
+    try:
+        from tqdm.auto import tqdm
+
+        return tqdm(total=total, initial=initial, desc="snapshots", unit="schedule", leave=False)
+    except ImportError:  # pragma: no cover
+        return None
+
+
+def generate_snapshots(robot_or_model, schedules, *, duration: float, dt: float, out,
+                       quantities=("acceleration",), stride: int = 1, model: str = "linear",
+                       batch_size: int | None = None, integrator: str = "trapezoidal", progress: bool = True,
+                       amplitude=None, seed: int = 0, overwrite: bool = False, process_index: int | None = None,
+                       process_count: int | None = None, params=None, fast: bool = True) -> Path:
+    """Simulate every schedule over ``duration`` s with step ``dt`` and store snapshots every ``stride`` steps.
+
+    ``robot_or_model``: robot TOML path, :class:`~softjax.Robot` or :class:`~softjax.FEModel`. ``schedules``: a set
+    spec for :func:`schedule_set` (``"all"``, ``"single"``, ``"shaking"``, an int N, ``"random:N"``; needs
+    ``amplitude`` in Pa) or a sequence of :class:`~softjax.PressureSchedule` (optionally ``(name, schedule)``).
+    ``quantities``: subset of acceleration, velocity, displacement (or a comma-separated string). ``model``:
+    "linear" (jitted, vmapped, sharded :class:`~softjax.rollout.LinearRollout`) or "nonlinear". ``batch_size``
+    (linear): schedules per jitted call, a multiple of the local device count (default 8 per device).
+    ``params``: :class:`~softjax.rollout.RolloutParams` (default: the robot's). Returns the path written (for
+    process k of several: ``out`` with ``.p{k}`` before the suffix). Rerunning the same call resumes.
+    """
+    from .dynamics import _coeffs, _steps
+
+    t_start = time.perf_counter()
+    quantities = _quantities(quantities)
+    if model not in ("linear", "nonlinear"):
+        raise SoftjaxError(f"unknown model {model!r}; choose linear or nonlinear")
+    _coeffs(integrator)
+    steps = _steps(float(duration), float(dt))
+    stride = int(stride)
+    if stride < 1 or steps % stride:
+        raise SoftjaxError(f"stride {stride} must divide the number of steps {steps} (duration {duration:g} s / "
+                           f"dt {dt:g} s)")
+    S = steps // stride
+    robot, fem = _resolve_model(robot_or_model)
+    names = list(fem.cavity_names)
+    max_p = robot.max_pressures if robot is not None else None
+    sched_names, scheds, desc = _normalize_schedules(schedules, names, amplitude=amplitude, dt=float(dt),
+                                                     duration=float(duration), seed=seed, max_pressures=max_p)
+    if process_index is None:
+        process_index = jax.process_index()
+    if process_count is None:
+        process_count = jax.process_count()
+    share = process_share(len(scheds), int(process_index), int(process_count))
+    path = process_file(out, int(process_index), int(process_count))
+    local = [scheds[i] for i in share]
+    if params is None:
+        if robot is None:
+            raise SoftjaxError("the model has no robot description: pass params=RolloutParams(...)")
+        from .rollout import RolloutParams
+
+        params = RolloutParams(robot.young_modulus, robot.poisson_ratio, robot.density, robot.rayleigh_alpha,
+                               robot.rayleigh_beta)
+    gravity = [float(x) for x in (robot.gravity if robot is not None else (0.0, 0.0, 0.0))]
+    from . import __version__
+
+    attrs = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "softjax_version": __version__,
+        "robot": str(Path(robot.path).resolve()) if robot is not None and robot.path is not None else "",
+        "n": int(fem.n), "m": int(fem.m), "actuator_names": _json(names), "dt": float(dt),
+        "duration": float(duration), "steps": int(steps), "stride": stride, "snapshots_per_schedule": int(S),
+        "model": model, "integrator": integrator, "quantities": _json(list(quantities)),
+        "params": _json({k: float(v) for k, v in zip(params._fields, params)}), "gravity": _json(gravity),
+        "n_schedules_total": len(scheds), "process_index": int(process_index), "process_count": int(process_count),
+        "schedule_set": desc, "units": _json(UNITS), "initial_state": "equilibrium under gravity and z(0)",
+        "displacement_reference": "q0: equilibrium under gravity at z = 0",
+        "acceleration_source": "scan state" if model == "linear" else "recomputed: -M^-1 (D v + grad Pi(u; z, g))",
+    }
+    times = (np.arange(1, S + 1) * stride) * float(dt)
+    offsets, ttab, vtab, interp = _schedule_tables(local, fem.m)
+    arrays = {
+        "free_dofs": np.asarray(fem.free_dofs, dtype=np.int64),
+        "schedule_index": np.repeat(share.astype(np.int64), S),
+        "time_s": np.tile(times, len(local)),
+        "schedules/index": share.astype(np.int64),
+        "schedules/names": np.array([sched_names[i] for i in share], dtype=object),
+        "schedules/offsets": offsets, "schedules/times": ttab, "schedules/values": vtab,
+        "schedules/interpolation": np.array(interp, dtype=object),
+    }
+    if not local:
+        log.warning("process %d of %d has no schedules", process_index, process_count)
+    writer = _SnapshotWriter(Path(path), attrs, arrays, fem.n, S, quantities, overwrite)
+    try:
+        todo = [j for j in range(len(local)) if not writer.done[j]]
+        n_done = len(local) - len(todo)
+        if writer.resumed:
+            log.info("%s: resuming, %d of %d schedules done", path, n_done, len(local))
+        bar = _progress(len(local), n_done, progress)
+        step_times = np.arange(steps + 1) * float(dt)
+        if todo and model == "linear":
+            runner = _LinearBatches(fem, float(dt), integrator, params, stride, quantities, batch_size, fast=fast,
+                                    n_todo=len(todo))
+            B = runner.batch_size
+            writer.f.attrs["devices"] = runner.devices  # of the latest run (not part of the job's identity)
+            log.info("linear snapshots: %d schedules to do, batches of %d on %d device(s)", len(todo), B,
+                     runner.devices)
+            for b, chunk in enumerate(_batches(todo, B)):
+                Z = np.zeros((B, steps + 1, fem.m))
+                for r, j in enumerate(chunk):
+                    Z[r] = local[j].sample(step_times)
+                outs = runner(Z)
+                if not all(np.all(np.isfinite(o[: len(chunk)])) for o in outs):
+                    raise SoftjaxError("linear rollout produced non-finite snapshots (unstable time step?)")
+                writer.write(chunk, {q: o[: len(chunk)] for q, o in zip(quantities, outs)})
+                log.info("batch %d flushed: schedules %s", b + 1, [int(share[j]) for j in chunk])
+                if bar is not None:
+                    bar.update(len(chunk))
+        elif todo:
+            _nonlinear(fem, float(dt), integrator, params, robot, local, todo, float(duration), stride,
+                       quantities, writer, share, bar)
+        if bar is not None:
+            bar.close()
+    finally:
+        writer.close()
+    log.info("%s: %d schedules x %d snapshots in %.1f s", path, len(local), S, time.perf_counter() - t_start)
+    return Path(path)
+
+
+def _nonlinear(fem, dt, integrator, params, robot, local, todo, duration, stride, quantities, writer, share, bar):
+    from .dynamics import NonlinearSimulator
+    from .fem import Material
+    from .linalg import SparseSolver
+
+    mat = Material(params.young_modulus, params.poisson_ratio, params.density)
+    g = robot.gravity if robot is not None else (0.0, 0.0, 0.0)
+    sim = NonlinearSimulator(fem, dt, integrator, material=mat, alpha=params.alpha, beta=params.beta, gravity=g)
+    Mf = SparseSolver().factorize(sim.M.tocsc()) if "acceleration" in quantities else None
+    for j in todo:
+        sched = local[j]
+        tr = sim.run(sched, duration, stride=stride)
+        u, v, ts = tr.states_u, tr.states_v, tr.state_times
+        out = {}
+        if "displacement" in quantities:
+            out["displacement"] = (u - sim.reference_u[None, :])[None]
+        if "velocity" in quantities:
+            out["velocity"] = v[None]
+        if "acceleration" in quantities:
+            Z = sched.sample(ts)
+            R = np.stack([sim.D @ v[k] + sim.static_residual(u[k], Z[k]) for k in range(len(ts))], axis=1)
+            out["acceleration"] = (-Mf.solve(R)).T[None]
+        writer.write([j], out)
+        log.info("schedule %d flushed", int(share[j]))
+        if bar is not None:
+            bar.update(1)
+
+
+# ---------------------------------------------------------------------------------------------------- merge
+def merge_snapshot_files(paths, out, *, overwrite: bool = False) -> Path:
+    """Join the per-process files of one job (``snaps.p0.h5``, ``snaps.p1.h5``, ...) into ``out``.
+
+    All files must be complete and from the same job (same attributes except the process share); together they
+    must hold every schedule exactly once. Columns are copied schedule by schedule (memory: one schedule)."""
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise SoftjaxError("no snapshot files to merge")
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise SoftjaxError(f"{out} exists; pass overwrite=True to replace it")
+    readers = [SnapshotFile(p) for p in paths]
+    try:
+        a0 = readers[0].attrs
+        skip = {"process_index", "process_count", "created", "runs"}
+        for r in readers:
+            a = r.attrs
+            for k in _IDENTITY:
+                if k in skip:
+                    continue
+                if a.get(k) != a0.get(k):
+                    raise SoftjaxError(f"{r.path} is from a different job than {readers[0].path} ({k} differs)")
+            if not r.complete:
+                raise SoftjaxError(f"{r.path}: {int((~r.done).sum())} schedules are not done; finish that process first")
+            if not np.array_equal(r.free_dofs, readers[0].free_dofs):
+                raise SoftjaxError(f"{r.path}: free_dofs differ from {readers[0].path}")
+        idx = np.concatenate([r.f["schedules/index"][...] for r in readers])
+        total = int(a0["n_schedules_total"])
+        if idx.size != np.unique(idx).size:
+            raise SoftjaxError("the files hold some schedules more than once")
+        if idx.size != total:
+            missing = sorted(set(range(total)) - set(idx.tolist()))
+            raise SoftjaxError(f"the files hold {idx.size} of {total} schedules (missing e.g. {missing[:5]}); "
+                               "merge the files of all processes")
+        # (file, local index) in global order
+        src = sorted((int(g), fi, j) for fi, r in enumerate(readers) for j, g in enumerate(r.f["schedules/index"][...]))
+        scheds = [readers[fi].schedule(j) for _, fi, j in src]
+        names = [readers[fi].schedule_names[j] for _, fi, j in src]
+        S = readers[0].snapshots_per_schedule
+        n = int(a0["n"])
+        quantities = readers[0].quantities
+        attrs = {k: v for k, v in a0.items() if k not in ("created", "runs")}
+        attrs.update(process_index=0, process_count=1, merged_from=_json([str(p) for p in paths]))
+        offsets, ttab, vtab, interp = _schedule_tables(scheds, int(a0["m"]))
+        order = np.arange(total, dtype=np.int64)
+        arrays = {
+            "free_dofs": readers[0].free_dofs, "schedule_index": np.repeat(order, S),
+            "time_s": np.tile(np.arange(1, S + 1) * int(a0["stride"]) * float(a0["dt"]), total), "schedules/index": order,
+            "schedules/names": np.array(names, dtype=object), "schedules/offsets": offsets,
+            "schedules/times": ttab, "schedules/values": vtab, "schedules/interpolation": np.array(interp, dtype=object),
+        }
+        if out.exists():
+            out.unlink()
+        w = _SnapshotWriter(out, attrs, arrays, n, S, quantities, overwrite=True)
+        try:
+            for g, fi, j in src:
+                cols = readers[fi].columns(j)
+                w.write([g], {q: readers[fi].f[q][:, cols].T[None] for q in quantities})
+            # the merged file's run bookkeeping reflects the source runs
+            w.f["run_id"][...] = np.concatenate([r.f["run_id"][...] for r in readers])[
+                np.argsort(idx, kind="stable")]
+            w.f.flush()
+        finally:
+            w.close()
+    finally:
+        for r in readers:
+            r.close()
+    return out
