@@ -152,6 +152,27 @@ def _make_solver(registry: FactorRegistry, n: int, rows, cols):
     return factorize, solve
 
 
+def _checkpointed_scan(step, carry, xs, chunk_len, first):
+    """``lax.scan(step, carry, xs)`` in ``jax.checkpoint``-ed chunks of ``chunk_len`` steps (the backward pass
+    keeps only chunk boundaries and recomputes inside a chunk); outputs stacked after ``first``."""
+    T = xs.shape[0]
+    c = max(1, min(chunk_len, T))
+    nchunks, rem = divmod(T, c)
+
+    @jax.checkpoint
+    def chunk(carry, xc):
+        return jax.lax.scan(step, carry, xc)
+
+    outs = [first[None]]
+    if nchunks:
+        carry, ys = jax.lax.scan(chunk, carry, xs[: nchunks * c].reshape(nchunks, c, *xs.shape[1:]))
+        outs.append(ys.reshape(nchunks * c, *ys.shape[2:]))
+    if rem:
+        carry, ys = jax.lax.scan(step, carry, xs[nchunks * c :])
+        outs.append(ys)
+    return jnp.concatenate(outs, axis=0)
+
+
 class LinearRollout:
     """Linear model (eq. 9) around q0(E) under gravity and z0, as a differentiable JAX function.
 
@@ -255,22 +276,7 @@ class LinearRollout:
 
             _, snaps = jax.lax.scan(block, (d0, v0, a0), U[1:].reshape(T // stride, stride, -1))
             return snaps
-        c = max(1, min(self.checkpoint, T))
-        nchunks, rem = divmod(T, c)
-
-        @jax.checkpoint
-        def chunk(carry, us):
-            return jax.lax.scan(step, carry, us)
-
-        carry = (d0, v0, a0)
-        outs = [markers(d0)[None]]
-        if nchunks:
-            carry, ys = jax.lax.scan(chunk, carry, U[1 : 1 + nchunks * c].reshape(nchunks, c, -1))
-            outs.append(ys.reshape(nchunks * c, *ys.shape[2:]))
-        if rem:
-            carry, ys = jax.lax.scan(step, carry, U[1 + nchunks * c :])
-            outs.append(ys)
-        return jnp.concatenate(outs, axis=0)
+        return _checkpointed_scan(step, (d0, v0, a0), U[1:], self.checkpoint, markers(d0))
 
 
 class NonlinearRollout:
@@ -390,20 +396,5 @@ class NonlinearRollout:
             u1 = u0 + h * v0 + h * h * (b0 * a0 + b1 * a1)
             return (u1, v1, a1), model.marker_positions(u1)
 
-        T = Z.shape[0] - 1
-        c = max(1, min(self.checkpoint, T))
-        nchunks, rem = divmod(T, c)
-
-        @jax.checkpoint
-        def chunk(carry, zs):
-            return jax.lax.scan(step, carry, zs)
-
-        carry = (u_init, jnp.zeros(n), jnp.zeros(n))
-        outs = [model.marker_positions(u_init)[None]]
-        if nchunks:
-            carry, ys = jax.lax.scan(chunk, carry, Z[1 : 1 + nchunks * c].reshape(nchunks, c, -1))
-            outs.append(ys.reshape(nchunks * c, *ys.shape[2:]))
-        if rem:
-            carry, ys = jax.lax.scan(step, carry, Z[1 + nchunks * c :])
-            outs.append(ys)
-        return jnp.concatenate(outs, axis=0)
+        return _checkpointed_scan(step, (u_init, jnp.zeros(n), jnp.zeros(n)), Z[1:], self.checkpoint,
+                                  model.marker_positions(u_init))
