@@ -35,7 +35,9 @@ def test_arm_gravity_equilibrium(arm_robot, arm_model, arm_gravity):
     r = arm_model.gravity_force(sj.Material(arm_robot.young_modulus, arm_robot.poisson_ratio, arm_robot.density),
                                 jnp.asarray(arm_robot.gravity))
     W = arm_model.total_mass(arm_robot.density) * 9.81
-    assert float(-np.asarray(r).reshape(-1, 3)[:, 2].sum()) <= W + 1e-12
+    # free-node gravity load + the share carried by the clamped base nodes = the whole weight
+    base_share = arm_robot.density * 9.81 * arm_model._node_volume[arm_model.fixed_nodes].sum()
+    np.testing.assert_allclose(float(-np.asarray(r).reshape(-1, 3)[:, 2].sum()) + base_share, W, rtol=1e-12)
 
 
 @pytest.mark.parametrize("cavity", [1, 6, 11])
