@@ -31,6 +31,8 @@ def _arm(mesh):
 
 
 def step_rates(mesh, steps):
+    import numpy as np
+
     sj, robot, model = _arm(mesh)
     eq = sj.solve_equilibrium(model)
     lin = sj.linearize(model, eq.u)
@@ -39,17 +41,31 @@ def step_rates(mesh, steps):
     out = {"mesh": mesh, "free_dofs": model.n, "dt": 0.01}
     for integ in ("trapezoidal", "backward-euler"):
         sim = sj.LinearSimulator(lin, 0.01, integ)
+        # baseline: the generic step (two SpMVs D vs, K ds + one solve) vs the Rayleigh one-SpMV step
+        sim._rayleigh = False
+        sim.run(sched, 0.1)
+        tr0 = sim.run(sched, steps * 0.01)
+        sim._rayleigh = None
         sim.run(sched, 0.1)
         tr = sim.run(sched, steps * 0.01)
         out[f"linear_{integ}_steps_per_s"] = steps / tr.seconds
+        out[f"linear_{integ}_generic_steps_per_s"] = steps / tr0.seconds
+        out[f"linear_{integ}_max_marker_diff_m"] = float(np.abs(tr.markers - tr0.markers).max())
+    n = max(20, steps // 2)
     for integ in ("trapezoidal", "backward-euler"):
+        # reference: tight tolerance (rtol 1e-9, no displacement-correction test), same integrator
+        ref = sj.NonlinearSimulator(model, 0.01, integ, reference_u=eq.u, rtol=1e-9, utol=0.0)
+        tref = ref.run(sched, n * 0.01, u0=eq.u)
         sim = sj.NonlinearSimulator(model, 0.01, integ, reference_u=eq.u)
         sim.run(sched, 0.02, u0=eq.u)
-        n = max(20, steps // 2)
         tr = sim.run(sched, n * 0.01, u0=eq.u)
         out[f"nonlinear_{integ}_steps_per_s"] = n / tr.seconds
         out[f"nonlinear_{integ}_newton_iterations"] = float(tr.newton_iterations[1:].mean())
         out[f"nonlinear_{integ}_refactorizations"] = tr.refactorizations
+        out[f"nonlinear_{integ}_tight_steps_per_s"] = n / tref.seconds
+        out[f"nonlinear_{integ}_tight_newton_iterations"] = float(tref.newton_iterations[1:].mean())
+        out[f"nonlinear_{integ}_max_marker_err_vs_tight_m"] = float(np.abs(tr.markers - tref.markers).max())
+    out["tip_excursion_m"] = float(np.abs(tref.markers[:, -1] - tref.markers[0, -1]).max())
     return out
 
 
@@ -113,7 +129,9 @@ def main():
     print(f"arm_{a.mesh} ({rates['free_dofs']} DOFs), dt = 10 ms:")
     for k, v in rates.items():
         if k.endswith("_per_s"):
-            print(f"  {k:40s} {v:8.1f}")
+            print(f"  {k:48s} {v:8.1f}")
+        elif k.endswith("_m"):
+            print(f"  {k:48s} {v:8.2e}")
     print(f"  SOFA nonlinear (paper, i7, quoted)          1.5 fps -> "
           f"{rates['nonlinear_trapezoidal_steps_per_s'] / 1.5:.1f}x")
     gf, gg = grads["forward"], grads["gradient"]

@@ -13,8 +13,15 @@ Damping is Rayleigh, D = alpha M + beta K0 with K0 = K(q0) at the reference equi
 linearization, eq. 5, and of the contract). The nonlinear solver is a modified Newton method on a1 with the
 iteration matrix S = M + g1 h D + b1 h^2 K factorized at q0 and refactorized at the current state only when
 convergence slows; convergence is checked every step, failure raises :class:`ConvergenceError` naming the time.
-Step convergence: ||R|| <= rtol * max(||f_g||, ||M a||, ||F_int - H^T z||) with rtol = 1e-5 by default (on
-arm_coarse, 1 s after a 40 kPa step, the markers differ by at most 2e-8 m from a run with rtol = 1e-9).
+Step convergence: ||R|| <= rtol * max(||f_g||, ||M a + D v||, ||F_int - H^T z||) with rtol = 1e-5, or the last
+displacement correction max|du| <= utol (default 1e-6 of the bounding-box diagonal, 3.5e-7 m
+on the arm) from a residual already within 1e3 rtol (then no further
+residual is evaluated). Measured (arm_paper, 1 s after a 40 + 30 kPa step, trapezoidal): 2.96 modified-Newton
+iterations per step, markers within 1.8e-6 m of a run with rtol = 1e-9 and no utol test (6.7 iterations per step)
+for a tip excursion of ~8e-3 m; arm_coarse 0.3e-6 m. Pass ``utol=0`` for the residual test alone.
+
+The linear simulator with Rayleigh D carries the products M v, K v, K d, M a, K a along the steps (M a from
+S a = rhs), so a step is one SpMV and one solve (resynchronised by explicit products every 64 steps).
 """
 
 from __future__ import annotations
@@ -152,6 +159,15 @@ class LinearSimulator:
             raise SoftjaxError("the linearization has no marker positions (markers_q0)")
         self.y0 = np.asarray(lin.markers_q0)
 
+    def _is_rayleigh(self) -> bool:
+        """Whether D = alpha M + beta K holds (checked on a random vector), enabling the one-SpMV step."""
+        if getattr(self, "_rayleigh", None) is None:
+            x = np.random.default_rng(0).standard_normal(self.lin.n)
+            Dx = self.D @ x
+            err = np.linalg.norm(Dx - self.lin.alpha * (self.M @ x) - self.lin.beta * (self.K @ x))
+            self._rayleigh = bool(err <= 1e-10 * max(np.linalg.norm(Dx), 1e-300))
+        return self._rayleigh
+
     def equilibrium(self, z) -> np.ndarray:
         """Static linear response d = K^-1 H^T (z - z0)."""
         from .linalg import factorize
@@ -187,10 +203,29 @@ class LinearSimulator:
         Y[0] = self.y0 + self.Phi @ d
         keep = []
         bar = _progress(nsteps, progress, "linear")
+        rayleigh = self._is_rayleigh()
+        al, be = lin.alpha, lin.beta
+        cd, ck = g1 * h, b1 * h * h
         for k in range(1, nsteps + 1):
             vs = v + (g0 * h) * a
             ds = d + h * v + (b0 * h * h) * a
-            a = self.S.solve(self.Ht @ U[k] - self.D @ vs - self.K @ ds)
+            if not rayleigh:
+                a = self.S.solve(self.Ht @ U[k] - self.D @ vs - self.K @ ds)
+            else:
+                # D = aM + bK: D vs + K ds from the products M v, K v, K d, M a, K a carried along, so a step
+                # costs one SpMV (K a) and one solve; M a follows from S a = rhs. Re-synchronised every 64 steps.
+                if (k - 1) % 64 == 0:
+                    Mv, Kv, Kd, Ma, Ka = self.M @ v, self.K @ v, self.K @ d, self.M @ a, self.K @ a
+                Mvs = Mv + (g0 * h) * Ma
+                Kvs = Kv + (g0 * h) * Ka
+                Kds = Kd + h * Kv + (b0 * h * h) * Ka
+                rhs = self.Ht @ U[k] - al * Mvs - be * Kvs - Kds
+                a = self.S.solve(rhs)
+                Ka = self.K @ a
+                Ma = (rhs - (cd * be + ck) * Ka) / (1.0 + cd * al)
+                Mv = Mvs + (g1 * h) * Ma
+                Kv = Kvs + (g1 * h) * Ka
+                Kd = Kds + (b1 * h * h) * Ka
             v = vs + (g1 * h) * a
             d = ds + (b1 * h * h) * a
             Y[k] = self.y0 + self.Phi @ d
@@ -217,7 +252,8 @@ class NonlinearSimulator:
 
     def __init__(self, model: FEModel, dt: float, integrator: str = "trapezoidal", *, material: Material | None = None,
                  alpha: float | None = None, beta: float | None = None, gravity=None, reference_u=None,
-                 reference_z=None, rtol: float = 1e-5, max_iter: int = 25, solver: str = "auto"):
+                 reference_z=None, rtol: float = 1e-5, utol: float | None = None, max_iter: int = 25,
+                 solver: str = "auto"):
         robot = getattr(model, "robot", None)
         if material is None:
             if robot is None:
@@ -229,7 +265,10 @@ class NonlinearSimulator:
         g = robot.gravity if (gravity is None and robot is not None) else (gravity if gravity is not None else (0, 0, 0))
         self.g = jnp.asarray(g, dtype=jnp.float64)
         self.coeffs = _coeffs(integrator)
-        self.rtol, self.max_iter = rtol, max_iter
+        if utol is None:  # 1e-6 of the model's size (bounding-box diagonal): 3.5e-7 m on the arm
+            pts = np.asarray(model.mesh.points)
+            utol = 1e-6 * float(np.linalg.norm(pts.max(0) - pts.min(0)))
+        self.rtol, self.utol, self.max_iter = rtol, float(utol), max_iter
         self._solver = SparseSolver(solver)
         zr = np.zeros(model.m) if reference_z is None else np.asarray(reference_z, dtype=np.float64)
         if reference_u is None:
@@ -244,6 +283,7 @@ class NonlinearSimulator:
         b0, b1, g0, g1 = self.coeffs
         h = self.dt
         self._c_d, self._c_k = g1 * h, b1 * h * h
+        self._Mg = (self.M + self._c_d * self.D).tocsr()  # M a1 + D v1 = Mg a1 + D vs: one SpMV per iteration
         self.S = self._solver.factorize((self.M + self._c_d * self.D + self._c_k * self.K0).tocsc())
         self.residual_log = None  # set to a list to record (step, iteration, ||R||)
         self._refac_iters, self._refac_gap = 6, 5  # refresh S after a step needing >= 6 its, at most every 5 steps
@@ -253,9 +293,11 @@ class NonlinearSimulator:
     def static_residual(self, u, z):
         return np.asarray(self.model.residual(jnp.asarray(u), self.material, jnp.asarray(z), self.g))
 
-    def _residual_j(self, u, z):
-        r, j = self.model.residual_and_min_jacobian(jnp.asarray(u), self.material, jnp.asarray(z), self.g)
-        return np.asarray(r), float(j)
+    def _residual_ok(self, u, z):
+        """Static residual and whether the state is admissible (finite energy: no element with J <= 0)."""
+        e, r = self.model.energy_and_residual(jnp.asarray(u), self.material, jnp.asarray(z), self.g)
+        r = np.asarray(r)
+        return r, bool(np.isfinite(float(e)) and np.all(np.isfinite(r)))
 
     def energy(self, u, v, z=None) -> float:
         """Total energy 1/2 v^T M v + Pi(u) (elastic + gravity + pressure potential at fixed z)."""
@@ -264,7 +306,7 @@ class NonlinearSimulator:
 
     def _refactor(self, u, z):
         K = self.model.pattern.symmetric_csc(self.model.tangent_values(jnp.asarray(u), self.material, jnp.asarray(z)))
-        S = (self.M + self._c_d * self.D).tocsc() + self._c_k * K
+        S = self._Mg.tocsc() + self._c_k * K
         self.S = self._solver.factorize(S)
 
     def run(self, schedule: PressureSchedule, duration: float, *, initial="equilibrium", u0=None, v0=None,
@@ -304,26 +346,27 @@ class NonlinearSimulator:
             a1 = -(b0 / b1) * a
             converged, last, refreshed = False, np.inf, False
             da = None
+            Dvs = self.D @ vs
             for it in range(1, self.max_iter + 1):
                 v1 = vs + (g1 * h) * a1
                 u1 = us + (b1 * h * h) * a1
-                r_static, jmin = self._residual_j(u1, z1)
+                r_static, ok = self._residual_ok(u1, z1)
                 cut = 0
-                while da is not None and cut < 8 and not (np.all(np.isfinite(r_static)) and jmin > 0):
+                while da is not None and cut < 8 and not ok:
                     da = 0.5 * da  # the full correction inverted an element: take half of it
                     a1 = a1 - da
                     v1 = vs + (g1 * h) * a1
                     u1 = us + (b1 * h * h) * a1
-                    r_static, jmin = self._residual_j(u1, z1)
+                    r_static, ok = self._residual_ok(u1, z1)
                     cut += 1
-                Ma = self.M @ a1
-                R = Ma + self.D @ v1 + r_static
+                R = self._Mg @ a1 + Dvs + r_static
                 rn = float(np.linalg.norm(R))
                 if self.residual_log is not None:
                     self.residual_log.append((k, it, rn))
-                scale = max(self.f_scale, float(np.linalg.norm(Ma)), float(np.linalg.norm(r_static - self._fg)))
-                if not np.isfinite(rn):
-                    break
+                # force scale: weight, inertia + damping forces, elastic + pressure forces
+                scale = max(self.f_scale, float(np.linalg.norm(R - r_static)), float(np.linalg.norm(r_static - self._fg)))
+                if not (ok and np.isfinite(rn)):
+                    break  # inverted element (even after halving the correction) or non-finite residual
                 if rn <= self.rtol * scale or (rn <= 1e3 * self.rtol * scale and rn > 0.5 * last):
                     converged = True  # converged, or stalled at the round-off floor just above rtol
                     break
@@ -336,6 +379,13 @@ class NonlinearSimulator:
                 last = rn
                 da = -self.S.solve(R)
                 a1 = a1 + da
+                if (b1 * h * h) * float(np.max(np.abs(da))) <= self.utol and rn <= 1e3 * self.rtol * scale:
+                    # the displacement correction is below utol: accept the corrected state without another
+                    # residual evaluation (the residual it came from was already within 1e3 rtol)
+                    v1 = vs + (g1 * h) * a1
+                    u1 = us + (b1 * h * h) * a1
+                    converged = True
+                    break
             iters[k] = it
             if not converged:
                 jmin = float(np.min(np.asarray(model.element_jacobians(jnp.asarray(us + (b1 * h * h) * a1)))))

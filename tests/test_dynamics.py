@@ -115,6 +115,28 @@ def test_linear_and_nonlinear_agree_for_small_pressures():
     assert errs[1] < 0.2 * errs[0]  # relative error -> 0 linearly with the amplitude
 
 
+def test_fast_paths_match_reference(arm_model, arm_gravity):
+    """The one-SpMV Rayleigh linear step equals the generic step; the default nonlinear tolerance (with the
+    displacement-correction test) stays within 5 um of a tight residual-only run on the arm."""
+    model = arm_model
+    lin = sj.linearize(model, arm_gravity.u)
+    sched = PressureSchedule.from_dict([0.0, 0.05], {"cavity_1": [0.0, 40e3]}, model.cavity_names)
+    sim = LinearSimulator(lin, 0.01)
+    assert sim._is_rayleigh()
+    fast = sim.run(sched, 1.5)
+    sim._rayleigh = False
+    generic = sim.run(sched, 1.5)
+    assert np.abs(fast.markers - generic.markers).max() < 1e-10
+    assert np.abs(generic.markers - generic.markers[0]).max() > 1e-3
+    tight = NonlinearSimulator(model, 0.01, reference_u=arm_gravity.u, rtol=1e-9, utol=0.0).run(sched, 0.3,
+                                                                                                 u0=arm_gravity.u)
+    default = NonlinearSimulator(model, 0.01, reference_u=arm_gravity.u)
+    assert 2e-7 < default.utol < 1e-6
+    dflt = default.run(sched, 0.3, u0=arm_gravity.u)
+    assert np.abs(dflt.markers - tight.markers).max() < 5e-6
+    assert dflt.newton_iterations[1:].mean() < tight.newton_iterations[1:].mean()
+
+
 def test_schedule_errors_and_clipping(tmp_path):
     names = ["a", "b"]
     with pytest.raises(ScheduleError, match="NaN"):
