@@ -34,6 +34,8 @@ from .io import element_stress, write_vtu  # noqa: E402
 from .schedule import PressureSchedule, ScheduleError  # noqa: E402
 from .rollout import FactorRegistry, LinearRollout, NonlinearRollout, RolloutParams  # noqa: E402
 from .dynamics import INTEGRATORS, LinearSimulator, NonlinearSimulator, Trajectory, integrator_amplification  # noqa: E402
+from .pod import POD, pod, pod_from_file, streaming_svd  # noqa: E402
+from .rom import DiscreteROM, ReducedModel, load_rom, reduce_linearization, reduction_error  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -46,4 +48,6 @@ __all__ = [
     "save_linearization", "lowest_modes", "modal_damping_ratios", "element_stress", "write_vtu",
     "PressureSchedule", "ScheduleError", "INTEGRATORS", "LinearSimulator", "NonlinearSimulator", "Trajectory",
     "integrator_amplification", "FactorRegistry", "LinearRollout", "NonlinearRollout", "RolloutParams",
+    "POD", "pod", "pod_from_file", "streaming_svd", "DiscreteROM", "ReducedModel", "load_rom",
+    "reduce_linearization", "reduction_error",
 ]

@@ -274,6 +274,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_snapshots)
 
+    s = sub.add_parser("reduce", help="POD of a snapshot file and the reduced linear model of eq. 12 (.npz/.mat)")
+    s.add_argument("snapshots", help="HDF5 snapshot file (softjax snapshots)")
+    s.add_argument("robot", help="robot TOML (the linearization point: gravity equilibrium, z = 0)")
+    s.add_argument("--rank", type=int, default=None, help="reduced state dimension r (even; r/2 POD vectors)")
+    s.add_argument("--tolerance", type=float, default=None,
+                   help="smallest basis with 1 - captured energy <= TOL (sum of sigma^2)")
+    s.add_argument("--quantity", default="acceleration", choices=["acceleration", "velocity", "displacement"])
+    s.add_argument("--inner-product", default="euclidean", choices=["euclidean", "mass"])
+    s.add_argument("--projection", default="galerkin", choices=["galerkin", "orthogonal"])
+    s.add_argument("--max-rank", type=int, default=200, help="POD vectors kept by the streaming SVD")
+    s.add_argument("--singular-values", default=None, help="also write the singular values (text)")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--out", required=True, help="ROM file (.npz or .mat)")
+    s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    s.set_defaults(func=cmd_reduce)
+
     s = sub.add_parser("mesh", help="generate meshes (needs gmsh: pip install 'softjax[mesh]')")
     msub = s.add_subparsers(dest="what", required=True)
     a = msub.add_parser("arm", help="the 3-segment, 12-cavity ribbed arm")
@@ -289,6 +305,49 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_reproduce)
     return p
+
+
+def cmd_reduce(args):
+    from .equilibrium import solve_equilibrium
+    from .errors import SoftjaxError
+    from .fem import FEModel
+    from .linearize import linearize
+    from .pod import pod_from_file
+    from .robot import load_robot
+    from .rom import reduce_linearization
+
+    if (args.rank is None) == (args.tolerance is None):
+        raise SoftjaxError("give exactly one of --rank R (reduced state dimension, even) or --tolerance TOL")
+    if args.rank is not None and (args.rank < 2 or args.rank % 2):
+        raise SoftjaxError(f"--rank {args.rank}: the reduced state x_r = (v_r, d_r) has an even dimension "
+                           "(the paper's r = 10 uses 5 POD vectors)")
+    t0 = time.perf_counter()
+    robot = load_robot(args.robot)
+    model = FEModel.from_robot(robot)
+    eq = solve_equilibrium(model, None, np.zeros(model.m), np.asarray(robot.gravity))
+    lin = linearize(model, eq.u)
+    max_rank = max(args.max_rank, (args.rank or 0) // 2)
+    p = pod_from_file(args.snapshots, args.quantity, max_rank=max_rank, inner_product=args.inner_product,
+                      M=lin.M if args.inner_product == "mass" else None)
+    if p.basis.shape[0] != lin.n:
+        raise SoftjaxError(f"{args.snapshots}: snapshots have {p.basis.shape[0]} DOFs, the robot {lin.n}")
+    k = args.rank // 2 if args.rank is not None else p.rank_for(args.tolerance)
+    rom = reduce_linearization(lin, p.basis, 2 * k, projection=args.projection, pod=p)
+    rom.save(args.out)
+    info = {"r": rom.r, "pod_vectors": k, "energy_fraction": rom.energy_fraction,
+            "sigma_fraction": p.sigma_fraction(k), "n_snapshots": p.n_snapshots, "quantity": p.quantity,
+            "inner_product": p.inner_product, "projection": rom.projection, "stable": rom.is_stable(),
+            "slowest_pole": float(np.max(rom.eigenvalues().real)), "seconds": time.perf_counter() - t0,
+            "out": str(args.out)}
+    if args.singular_values:
+        np.savetxt(args.singular_values, p.singular_values, header="singular values of S (eq. 14)")
+    if args.json:
+        print(json.dumps(info))
+    else:
+        print(f"wrote {args.out}: r = {rom.r} ({k} POD vectors of {p.n_snapshots} {p.quantity} snapshots), "
+              f"energy captured {100 * rom.energy_fraction:.2f} %, sum of sigma {100 * info['sigma_fraction']:.1f} %, "
+              f"stable={info['stable']}")
+    return 0
 
 
 def main(argv=None) -> int:
