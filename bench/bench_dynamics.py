@@ -22,6 +22,15 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _vm_hwm_mb():
+    """Peak resident memory of this process (VmHWM; getrusage's ru_maxrss is inherited across fork/exec on
+    Linux, so a subprocess started by a large parent would report the parent's peak)."""
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def _arm(mesh):
     import softjax as sj
 
@@ -87,16 +96,16 @@ def gradient_cost(mesh, steps, mode):
         return jnp.sum((ro(q, Z) - target) ** 2)
 
     fn = jax.jit(loss) if mode == "forward" else jax.jit(jax.value_and_grad(loss))
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss0 = _vm_hwm_mb()
     jax.block_until_ready(fn(p))
     ts = []
     for _ in range(3):
         t = time.perf_counter()
         jax.block_until_ready(fn(p))
         ts.append(time.perf_counter() - t)
-    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return {"mode": mode, "steps": steps, "seconds": sorted(ts)[1], "peak_rss_mb": rss1 / 1024,
-            "rss_before_mb": rss0 / 1024}
+    rss1 = _vm_hwm_mb()
+    return {"mode": mode, "steps": steps, "seconds": sorted(ts)[1], "peak_rss_mb": rss1,
+            "rss_before_mb": rss0}
 
 
 def main():

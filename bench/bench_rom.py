@@ -24,6 +24,15 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _vm_hwm_mb():
+    """Peak resident memory of this process (VmHWM; getrusage's ru_maxrss is inherited across fork/exec on
+    Linux, so a subprocess started by a large parent would report the parent's peak)."""
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def pod_sub(path, max_cols):
     import numpy as np
 
@@ -31,7 +40,7 @@ def pod_sub(path, max_cols):
     from softjax.pod import pod
     from softjax.snapshots import SnapshotFile
 
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss0 = _vm_hwm_mb()
     t = time.perf_counter()
     if max_cols:
         with SnapshotFile(path) as f:
@@ -40,8 +49,8 @@ def pod_sub(path, max_cols):
     else:
         p = sj.pod_from_file(path, max_rank=150, block=512)
     sec = time.perf_counter() - t
-    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return {"columns": p.n_snapshots, "seconds": sec, "peak_rss_mb": rss1 / 1024, "rss_before_mb": rss0 / 1024,
+    rss1 = _vm_hwm_mb()
+    return {"columns": p.n_snapshots, "seconds": sec, "peak_rss_mb": rss1, "rss_before_mb": rss0,
             "rows": int(p.basis.shape[0]), "energy_5": p.energy_fraction(5)}
 
 

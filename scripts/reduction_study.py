@@ -2,8 +2,9 @@
 
     python scripts/reduction_study.py [--mesh paper|coarse] [--out reduction_study]
 
-Snapshots: acceleration of the 12 single-cavity steps at 30 kPa (1 s, dt = 10 ms, linear full-order model around
-the gravity equilibrium), as the paper's exhaustive actuation sampling. Held-out inputs (not in the set):
+Snapshots: SOFA MOR's "shaking" set (each cavity ramped 0 -> 30 kPa -> 0 over 1 s, dt = 10 ms, linear full-order
+model around the gravity equilibrium), displacement (POD, the default of this study) and acceleration (POD-acc,
+the paper's choice). Held-out inputs (not in the set):
 overlapping ramps of three cavities and a sine + step pair. ROMs: POD + Galerkin (default), POD + the paper's
 orthogonal projection, and modal truncation (lowest eigenmodes) with the same r, each against the full-order
 linear model, and the default POD ROM also against the nonlinear full-order model. Writes ``singular_values.png``,
@@ -59,18 +60,20 @@ def main():
     eq = sj.solve_equilibrium(model)
     lin = sj.linearize(model, eq.u)
     t0 = time.perf_counter()
-    snaps = generate_snapshots(model, "single", amplitude=30e3, duration=1.0, dt=0.01, out=out / "snaps.h5",
-                               progress=False)
+    snaps = generate_snapshots(model, "shaking", amplitude=30e3, duration=1.0, dt=0.01, out=out / "snaps.h5",
+                               progress=False, quantities=("acceleration", "displacement"), overwrite=True)
     t_snap = time.perf_counter() - t0
     t0 = time.perf_counter()
-    p = sj.pod_from_file(snaps, max_rank=150)
+    p = sj.pod_from_file(snaps, "displacement", max_rank=150)
     t_pod = time.perf_counter() - t0
+    pa = sj.pod_from_file(snaps, "acceleration", max_rank=150)
     ranks = [int(r) for r in a.ranks.split(",")]
     kmax = max(ranks) // 2
     _, phi = sj.lowest_modes(lin.K, lin.M, kmax)
     roms = {}
     for r in ranks:
         roms[f"POD r={r}"] = sj.reduce_linearization(lin, p.basis, r, pod=p)
+        roms[f"POD-acc r={r}"] = sj.reduce_linearization(lin, pa.basis, r, pod=pa)
         roms[f"POD-orth r={r}"] = sj.reduce_linearization(lin, p.basis, r, projection="orthogonal", pod=p)
         roms[f"modal r={r}"] = sj.reduce_linearization(lin, phi, r)
     scheds = held_out(model.cavity_names)
@@ -99,7 +102,10 @@ def main():
     ax[0].semilogy(np.arange(1, len(s) + 1), s / s[0], ".-")
     ax[0].set_xlabel("index i")
     ax[0].set_ylabel("sigma_i / sigma_1")
-    ax[0].set_title(f"arm_{a.mesh}: POD of {p.n_snapshots} acceleration snapshots")
+    sa = pa.singular_values
+    ax[0].semilogy(np.arange(1, len(sa) + 1), sa / sa[0], ".-", label="acceleration")
+    ax[0].legend(["displacement", "acceleration"])
+    ax[0].set_title(f"arm_{a.mesh}: POD of {p.n_snapshots} snapshots")
     ax[0].grid(True, which="both", alpha=0.3)
     ax[1].plot(np.arange(1, len(c) + 1), 100 * c, ".-", label="sum sigma^2 (energy)")
     ax[1].plot(np.arange(1, len(s) + 1), 100 * np.cumsum(s) / s.sum(), ".-", label="sum sigma")
@@ -113,15 +119,17 @@ def main():
     fig.savefig(out / "singular_values.png", dpi=120)
 
     lines = [f"# Reduction error, arm_{a.mesh} ({lin.n} DOFs)", "",
-             f"Snapshots: {p.n_snapshots} accelerations (12 single-cavity 30 kPa steps, 1 s, dt 10 ms) in "
-             f"{t_snap:.1f} s; streamed POD {t_pod:.1f} s. First 5 POD vectors: {100 * c[4]:.1f} % of sum sigma^2, "
-             f"{100 * p.sigma_fraction(5):.1f} % of sum sigma (the paper: 71.4 %).", "",
+             f"Snapshots: {p.n_snapshots} displacements and accelerations (shaking: 12 cavities ramped 0-30-0 kPa, "
+             f"1 s, dt 10 ms) in {t_snap:.1f} s; streamed POD {t_pod:.1f} s. First 5 POD vectors: displacement "
+             f"{100 * c[4]:.1f} % of sum sigma^2 ({100 * p.sigma_fraction(5):.1f} % of sum sigma), acceleration "
+             f"{100 * pa.energy_fraction(5):.1f} % ({100 * pa.sigma_fraction(5):.1f} % of sum sigma; the paper: "
+             "71.4 %).", "",
              "Held-out schedules, 1.5 s, dt 10 ms, trapezoidal; error = marker position distance; relative to the "
              "largest tip excursion of the full-order linear run.", "",
              "| schedule | ROM | against | r | tip max error (mm) | tip error / excursion | max error (mm) | "
              "RMS error (mm) | stable |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['schedule']} | {r['rom'].split(' ')[0]} | {r['against']} | {r['r']} | "
+        lines.append(f"| {r['schedule']} | {r['rom'].rsplit(' ', 1)[0]} | {r['against']} | {r['r']} | "
                      f"{1e3 * r['tip_max_error_m']:.4f} | {100 * r['tip_error_over_excursion']:.2f} % | "
                      f"{1e3 * r['max_error_m']:.4f} | {1e3 * r['rms_error_m']:.4f} | {r['stable']} |")
     lines += ["", "Full-order linear vs nonlinear (linearization error, for scale): " + ", ".join(
