@@ -290,6 +290,48 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_reduce)
 
+    s = sub.add_parser("record", help="synthetic motion-capture recording (C3D or CSV in mm) + pressure log")
+    s.add_argument("robot", help="robot TOML")
+    s.add_argument("--schedule", required=True, help="CSV time_s,<actuator>,...")
+    s.add_argument("--pressure-units", default="Pa", choices=["Pa", "kPa", "mbar", "bar"])
+    s.add_argument("--duration", type=float, required=True, help="s")
+    s.add_argument("--out", required=True, help="marker file (.c3d or .csv)")
+    s.add_argument("--pressures-out", default=None, help="pressure log CSV (default: <out>_pressures.csv)")
+    s.add_argument("--rate", type=float, default=120.0, help="marker rate, Hz")
+    s.add_argument("--log-rate", type=float, default=50.0, help="pressure log rate, Hz")
+    s.add_argument("--noise-mm", type=float, default=0.2)
+    s.add_argument("--dropout", type=float, default=0.02, help="fraction of frames missing per marker")
+    s.add_argument("--frame-offset", default="0,0,0,0,0,0", help="rx,ry,rz (deg, rotation vector),tx,ty,tz (mm)")
+    s.add_argument("--time-offset", type=float, default=0.0, help="pressure clock - marker clock, s")
+    s.add_argument("--dt", type=float, default=1e-3, help="simulation step, s")
+    s.add_argument("--integrator", default="trapezoidal", choices=["trapezoidal", "backward-euler"])
+    s.add_argument("--model", default="linear", choices=["linear", "nonlinear"])
+    s.add_argument("--set", action="append", metavar="NAME=VALUE", help="true alpha / beta / young_modulus")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    s.set_defaults(func=cmd_record)
+
+    s = sub.add_parser("identify", help="fit alpha, beta, E to marker recordings (fit damping from logs)")
+    s.add_argument("robot", help="robot TOML")
+    s.add_argument("--markers", action="append", required=True, help="C3D or CSV marker file (repeatable)")
+    s.add_argument("--pressures", action="append", required=True, help="pressure log CSV (one per --markers)")
+    s.add_argument("--marker-units", default="mm", choices=["mm", "m"], help="CSV marker units")
+    s.add_argument("--pressure-units", default="Pa", choices=["Pa", "kPa", "mbar", "bar"])
+    s.add_argument("--fit", default="alpha,beta,young_modulus")
+    s.add_argument("--dt", type=float, default=0.01, help="simulation step of the fit, s")
+    s.add_argument("--model", default="linear", choices=["linear", "nonlinear"])
+    s.add_argument("--time-offset", default="auto", help="'auto' or seconds (pressure clock - marker clock)")
+    s.add_argument("--fit-time-offset", action="store_true")
+    s.add_argument("--optimizer", default="lbfgs", choices=["lbfgs", "adam"])
+    s.add_argument("--max-iter", type=int, default=60)
+    s.add_argument("--checkpoint", default=None, help="optimizer checkpoint file (a rerun resumes)")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--plot", default=None, help="PNG of measured vs simulated tip x, y, z and residuals")
+    s.add_argument("--out", default=None, help="identified robot TOML")
+    s.add_argument("--quiet", action="store_true")
+    s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    s.set_defaults(func=cmd_identify)
+
     s = sub.add_parser("mesh", help="generate meshes (needs gmsh: pip install 'softjax[mesh]')")
     msub = s.add_subparsers(dest="what", required=True)
     a = msub.add_parser("arm", help="the 3-segment, 12-cavity ribbed arm")
@@ -347,6 +389,93 @@ def cmd_reduce(args):
         print(f"wrote {args.out}: r = {rom.r} ({k} POD vectors of {p.n_snapshots} {p.quantity} snapshots), "
               f"energy captured {100 * rom.energy_fraction:.2f} %, sum of sigma {100 * info['sigma_fraction']:.1f} %, "
               f"stable={info['stable']}")
+    return 0
+
+
+def _floats(text, n, what):
+    from .errors import SoftjaxError
+
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise SoftjaxError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
+    if len(v) != n:
+        raise SoftjaxError(f"{what}: expected {n} comma-separated numbers, got {len(v)}")
+    return v
+
+
+def cmd_record(args):
+    import identification as idn
+
+    from .fem import FEModel
+    from .robot import load_robot
+    from .schedule import PressureSchedule
+
+    robot = load_robot(args.robot)
+    model = FEModel.from_robot(robot)
+    sched = PressureSchedule.from_csv(args.schedule, robot.actuator_names, units=args.pressure_units)
+    par = {}
+    for item in args.set or []:
+        k, _, v = item.partition("=")
+        if k not in idn.PARAMETERS:
+            from .errors import SoftjaxError
+
+            raise SoftjaxError(f"--set {item}: unknown parameter {k!r} ({', '.join(idn.PARAMETERS)})")
+        par[k] = float(v)
+    rec, log = idn.synthesize_recording(
+        model, sched, args.duration, rate=args.rate, pressure_rate=args.log_rate, noise_mm=args.noise_mm,
+        dropout=args.dropout, frame_offset=_floats(args.frame_offset, 6, "--frame-offset"),
+        time_offset=args.time_offset, dt=args.dt, integrator=args.integrator, simulator=args.model,
+        parameters=par, seed=args.seed)
+    out = Path(args.out)
+    if out.suffix.lower() == ".c3d":
+        rec.write_c3d(out, units="mm")
+    else:
+        rec.write_csv(out, units="mm")
+    plog = Path(args.pressures_out) if args.pressures_out else out.with_name(out.stem + "_pressures.csv")
+    idn.write_pressures_csv(plog, log.times, log.values, robot.actuator_names, units="kPa")
+    print(f"wrote {out} (markers, mm, {args.rate:g} Hz) and {plog} (pressures, kPa, {args.log_rate:g} Hz)",
+          file=sys.stderr)
+    return 0
+
+
+def cmd_identify(args):
+    import identification as idn
+
+    from .errors import SoftjaxError
+    from .fem import FEModel
+    from .robot import load_robot
+
+    robot = load_robot(args.robot)
+    model = FEModel.from_robot(robot)
+    if len(args.markers) != len(args.pressures):
+        raise SoftjaxError(f"give one --pressures per --markers ({len(args.markers)} vs {len(args.pressures)})")
+    recs = []
+    for mk, pr in zip(args.markers, args.pressures):
+        m = idn.read_markers(mk, units=args.marker_units)
+        p = idn.read_pressures(pr, robot.actuator_names, units=args.pressure_units)
+        recs.append(idn.Recording(m, p, Path(mk).name))
+    offset = "auto" if args.time_offset == "auto" else float(args.time_offset)
+    res = idn.fit_parameters(model, recs, fit=args.fit, dt=args.dt, simulator=args.model, time_offset=offset,
+                             fit_time_offset=args.fit_time_offset, optimizer=args.optimizer, max_iter=args.max_iter,
+                             checkpoint=args.checkpoint, progress=not args.quiet and not args.json)
+    if args.out:
+        idn.write_identified_toml(args.robot, {k: res.values[k] for k in res.names}, args.out,
+                                  note=", ".join(Path(m).name for m in args.markers))
+    if args.plot:
+        idn.plot_fit(res, args.plot, names=[r.name for r in recs])
+    if args.json:
+        print(json.dumps(res.to_json()))
+    else:
+        for k in res.names:
+            print(f"{k:14s} = {res.values[k]:.6g} +- {res.std[k]:.2g}  (from {res.initial[k]:.4g})")
+        if res.not_identifiable:
+            print(f"not separately identifiable (|correlation| > 0.95): {', '.join(res.not_identifiable)}")
+        if res.damping_ratio_mode1 is not None:
+            print(f"mode 1: {res.frequency_mode1_hz:.3f} Hz, damping ratio {res.damping_ratio_mode1:.4f}")
+        print(f"RMSE {res.rmse_m * 1e3:.3f} mm, max {res.max_error_m * 1e3:.3f} mm, {res.iterations} iterations, "
+              f"converged={res.converged}, time offsets {[round(t, 4) for t in res.time_offsets]} s "
+              f"({res.offset_method}), {res.seconds:.1f} s")
     return 0
 
 

@@ -1,0 +1,96 @@
+"""Rigid registration of the motion-capture frame to the model frame and time alignment of the logs."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["kabsch", "rotation_matrix", "rotation_vector", "non_collinear", "estimate_frame_and_offset"]
+
+
+def kabsch(P, Q, w=None):
+    """(R, t) minimising sum_i w_i |R P_i + t - Q_i|^2 over rotations (det R = +1). P, Q: (N, 3)."""
+    P, Q = np.asarray(P, float), np.asarray(Q, float)
+    w = np.ones(len(P)) if w is None else np.asarray(w, float)
+    w = w / w.sum()
+    pc, qc = w @ P, w @ Q
+    H = (P - pc).T @ ((Q - qc) * w[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, qc - R @ pc
+
+
+def rotation_matrix(w):
+    """Rodrigues: rotation by |w| rad about w/|w| (numpy or jax arrays)."""
+    import jax.numpy as jnp
+
+    th2 = jnp.dot(w, w)
+    small = th2 < 1e-12
+    th2s = jnp.where(small, 1.0, th2)  # keep the unused branch finite (its gradient would be NaN at w = 0)
+    th = jnp.sqrt(th2s)
+    K = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
+    return jnp.eye(3) + a * K + b * (K @ K)
+
+
+def rotation_vector(R):
+    """Inverse of :func:`rotation_matrix` (angle < pi)."""
+    R = np.asarray(R, float)
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(c)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-8:
+        return 0.5 * v
+    return th / (2.0 * np.sin(th)) * v
+
+
+def non_collinear(points, tol=1e-3) -> bool:
+    """Whether >= 3 points span a plane (second singular value of the centred cloud > tol * first)."""
+    P = np.asarray(points, float)
+    if len(P) < 3:
+        return False
+    s = np.linalg.svd(P - P.mean(0), compute_uv=False)
+    return bool(s[1] > tol * s[0])
+
+
+def _interp(Y, dt, s):
+    """Linear interpolation of Y (T+1, ...) on t_k = k dt at times s (F,); NaN outside."""
+    T = Y.shape[0] - 1
+    x = s / dt
+    i = np.clip(np.floor(x).astype(int), 0, T - 1)
+    w = (x - i)[:, None, None]
+    out = (1 - w) * Y[i] + w * Y[i + 1]
+    out[(x < 0) | (x > T)] = np.nan
+    return out
+
+
+def estimate_frame_and_offset(times, measured, Ysim, dt, *, max_offset=0.5, step=None, offset=None):
+    """Rigid transform (mocap -> model) and time offset (pressure clock = marker clock + offset) from a simulated
+    marker trajectory ``Ysim`` (T+1, k, 3) on t_k = k dt: for each candidate offset, Kabsch over all visible
+    (frame, marker) pairs; the offset with the least residual wins. ``offset`` given: only the transform.
+    Returns (R, t, offset, rms_m, method)."""
+    vis = np.all(np.isfinite(measured), axis=2)
+    anyvis = vis.any(0)
+    meas_pts = np.nanmedian(measured[:, anyvis], axis=0) if anyvis.any() else np.zeros((0, 3))
+    can_rotate = non_collinear(meas_pts)
+    cands = [float(offset)] if offset is not None else list(
+        np.arange(-max_offset, max_offset + 1e-12, step or float(np.median(np.diff(times)))))
+    best = None
+    for tau in cands:
+        S = _interp(Ysim, dt, times + tau)
+        ok = vis & np.all(np.isfinite(S), axis=2)
+        if ok.sum() < 3:
+            continue
+        P, Q = measured[ok], S[ok]
+        if can_rotate:
+            R, t = kabsch(P, Q)
+        else:
+            R, t = np.eye(3), (Q - P).mean(0)
+        res = np.sqrt(np.mean(np.sum((P @ R.T + t - Q) ** 2, axis=1)))
+        if best is None or res < best[3]:
+            best = (R, t, tau, res)
+    if best is None:
+        raise ValueError("no overlap between the marker frames and the simulated time span")
+    method = "kabsch over all visible frames" if can_rotate else "translation only (markers collinear or < 3)"
+    return (*best, method)

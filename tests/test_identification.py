@@ -1,0 +1,135 @@
+"""Identification package: recordings (C3D / CSV, units, gaps, errors), frame registration, time alignment,
+identified TOML, and the fit of alpha, beta, E from synthetic recordings on arm_coarse."""
+
+import json
+
+import numpy as np
+import pytest
+
+import identification as idn
+import softjax as sj
+from softjax.cli import main as cli_main
+
+from conftest import MESHES
+
+TOML = MESHES / "arm_coarse.toml"
+
+
+def _rec(F=50, k=4, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(F) / 120.0
+    P = rng.uniform(-0.2, 0.2, (F, k, 3))
+    P[5:9, 1] = np.nan
+    return idn.MarkerRecording(t, P, [f"m{i}" for i in range(k)], "test")
+
+
+def test_c3d_and_csv_roundtrip_in_mm_with_gaps(tmp_path):
+    rec = _rec()
+    for path in (rec.write_c3d(tmp_path / "r.c3d"), rec.write_csv(tmp_path / "r.csv")):
+        back = idn.read_markers(path)  # CSV default units mm; C3D units from POINT:UNITS
+        assert back.names == rec.names and back.units_in_file == "mm"
+        np.testing.assert_allclose(back.times, rec.times, atol=1e-9)
+        assert np.array_equal(np.isnan(back.positions), np.isnan(rec.positions))
+        np.testing.assert_allclose(back.positions, rec.positions, atol=1e-7, equal_nan=True)  # float32 in C3D
+    rec.write_csv(tmp_path / "m.csv", units="m")
+    np.testing.assert_allclose(idn.read_markers(tmp_path / "m.csv", units="m").positions, rec.positions,
+                               equal_nan=True)
+    # wrong units: a CSV in mm read as metres is refused
+    with pytest.raises(idn.RecordingError, match="wrong units"):
+        idn.read_markers(tmp_path / "r.csv", units="m")
+
+
+def test_bad_recordings_give_clear_errors(tmp_path):
+    rec = _rec()
+    with pytest.raises(idn.RecordingError, match=r"missing markers \['tip'\].*not in the robot \['m3'\]"):
+        rec.select(["m0", "m1", "m2", "tip"])
+    dead = _rec()
+    dead.positions[:, 2] = np.nan
+    dead.write_csv(tmp_path / "dead.csv")
+    with pytest.raises(idn.RecordingError, match=r"never visible.*m2"):
+        idn.read_markers(tmp_path / "dead.csv")
+    back = _rec()
+    back.times[10] = back.times[9]
+    back.write_csv(tmp_path / "t.csv")
+    with pytest.raises(idn.RecordingError, match="not strictly increasing at frame 10"):
+        idn.read_markers(tmp_path / "t.csv")
+    names = ["cavity_1", "cavity_2"]
+    (tmp_path / "p.csv").write_text("time_s,cavity_1,cavity_9\n0,0,0\n1,10,0\n")
+    with pytest.raises(idn.RecordingError, match=r"unknown actuators \['cavity_9'\]"):
+        idn.read_pressures(tmp_path / "p.csv", names, units="kPa")
+    (tmp_path / "n.csv").write_text("time_s,cavity_1\n0,0\n1,-3\n")
+    with pytest.raises(idn.RecordingError, match="negative"):
+        idn.read_pressures(tmp_path / "n.csv", names, units="kPa")
+    (tmp_path / "k.csv").write_text("time_s,cavity_1\n0,0\n1,30\n")
+    with pytest.raises(idn.RecordingError, match="kPa values read as Pa"):
+        idn.read_pressures(tmp_path / "k.csv", names, units="Pa")
+    z = idn.read_pressures(tmp_path / "k.csv", names, units="kPa")
+    np.testing.assert_allclose(z.sample([0.5, 1.0]), [[0.0, 0.0], [30e3, 0.0]])  # zero-order hold, Pa
+    with pytest.raises(idn.RecordingError, match="not found"):
+        idn.read_markers(tmp_path / "none.c3d")
+
+
+def test_kabsch_rotation_vector_and_offset_estimate():
+    import jax
+
+    rng = np.random.default_rng(4)
+    w = np.radians([3.0, -2.0, 5.0])
+    R = np.asarray(idn.rotation_matrix(w))
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-14)
+    np.testing.assert_allclose(idn.rotation_vector(R), w, atol=1e-12)
+    assert np.all(np.isfinite(jax.grad(lambda v: idn.rotation_matrix(v)[0, 1])(np.zeros(3))))
+    P = rng.standard_normal((20, 3))
+    Q = P @ R.T + np.array([0.01, -0.02, 0.005])
+    R2, t2 = idn.kabsch(P, Q)
+    np.testing.assert_allclose(R2, R, atol=1e-12)
+    # time offset: a decaying oscillation sampled with a shift of 0.05 s, in a rotated frame
+    dt = 0.002
+    tt = np.arange(0, 3, dt)
+    Y = np.stack([np.stack([0.3 * np.exp(-tt) * np.cos(7 * tt + j), 0.2 + 0 * tt, 0.01 * j + 0.02 * np.sin(5 * tt)],
+                           1) for j in range(4)], 1)
+    Y[:, :, 1] += np.arange(4)[None, :] * 0.05
+    tm = np.arange(0, 2.5, 1 / 120)
+    meas = np.stack([np.stack([np.interp(tm + 0.05, tt, Y[:, j, c]) for c in range(3)], 1) for j in range(4)], 1)
+    meas = (meas - np.array([0.01, 0.0, -0.02])) @ R
+    R3, t3, tau, rms, method = idn.estimate_frame_and_offset(tm, meas, Y, dt, max_offset=0.2)
+    assert abs(tau - 0.05) <= 1 / 120 and rms < 1e-3 and "kabsch" in method
+    np.testing.assert_allclose(R3, R, atol=2e-2)
+
+
+def test_identified_toml_keeps_the_file_usable(tmp_path):
+    out = idn.write_identified_toml(TOML, {"alpha": 1.25, "young_modulus": 5.1e5}, tmp_path / "sub" / "id.toml")
+    r = sj.load_robot(out)
+    assert r.rayleigh_alpha == 1.25 and r.young_modulus == 5.1e5
+    assert r.rayleigh_beta == sj.load_robot(TOML).rayleigh_beta
+    assert r.mesh_file.exists()
+
+
+def _schedules(names):
+    """Informative schedules (several cavities, multi-step): release from an actuated pose, steps to others."""
+    t = np.array([0.0, 0.4, 1.6, 2.8, 4.0])
+    a = sj.PressureSchedule.from_dict(t, {names[0]: [30e3, 0, 0, 20e3, 0], names[5]: [0, 0, 25e3, 0, 0],
+                                          names[10]: [0, 30e3, 0, 0, 30e3]}, names)
+    return a
+
+
+@pytest.mark.slow
+def test_fit_recovers_hidden_parameters_on_arm_coarse(arm_model, tmp_path, capsys):
+    """Synthetic 5 s, 120 Hz recording (0.2 mm noise, 2 % gaps, rotated and shifted frame, 0.05 s clock offset,
+    1 ms simulation) fitted at dt = 10 ms from values off by 2.5x / 2x."""
+    names = arm_model.cavity_names
+    truth = {"alpha": 0.6, "beta": 0.006, "young_modulus": 4.5e5}
+    rec, log = idn.synthesize_recording(arm_model, _schedules(names), 5.0, frame_offset=(2, -1, 3, 5, -3, 10),
+                                        time_offset=0.05, parameters=truth, dt=1e-3)
+    res = idn.fit_parameters(arm_model, [idn.Recording(rec, log, "multi-step")],
+                             initial={"alpha": 1.5, "beta": 0.015, "young_modulus": 9e5}, dt=0.01, progress=False)
+    assert res.converged
+    assert abs(res.values["young_modulus"] / 4.5e5 - 1) < 0.02
+    for k in truth:
+        assert abs(res.values[k] - truth[k]) <= 3 * res.std[k], (k, res.values[k], res.std[k])
+    f1 = res.frequency_mode1_hz
+    zeta_true = float(sj.modal_damping_ratios([f1], 0.6, 0.006)[0])
+    assert abs(res.damping_ratio_mode1 / zeta_true - 1) < 0.05
+    assert abs(res.time_offsets[0] - 0.05) < 1 / 120
+    np.testing.assert_allclose(res.transforms[0]["translation_m"], [5e-3, -3e-3, 10e-3], atol=5e-4)
+    np.testing.assert_allclose(res.transforms[0]["rotation_deg"], [2, -1, 3], atol=0.2)
+    assert res.rmse_m < 0.4e-3
