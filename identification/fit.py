@@ -101,7 +101,7 @@ def _signature(recs, settings) -> str:
 
 def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = None, dt: float = 0.01,
                    integrator: str = "trapezoidal", simulator: str = "linear", frame: str = "auto",
-                   time_offset="auto", fit_time_offset: bool = False, max_offset: float = 0.5,
+                   time_offset="auto", fit_time_offset: bool | None = None, max_offset: float = 0.5,
                    optimizer: str = "lbfgs", max_iter: int = 60, learning_rate: float = 0.05, gtol: float = 1e-6,
                    ftol: float = 1e-9, bounds: dict | None = None, checkpoint=None, progress: bool = True,
                    compute_std: bool = True) -> FitResult:
@@ -110,10 +110,12 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     ``initial``: starting values (default: the robot's). ``frame``: "auto" (Kabsch start, then fitted jointly),
     "fit" (start from identity, fitted), or "fixed" (identity, the mocap frame is the model frame).
     ``time_offset``: "auto" (grid search with the initial parameters), a number (s; pressure clock = marker clock
-    + offset), per recording a list; ``fit_time_offset`` refines it in the fit. ``checkpoint``: file for the
+    + offset), per recording a list; ``fit_time_offset`` refines it in the fit (default: when "auto"). ``checkpoint``: file for the
     optimizer state; rerunning the same fit resumes from it.
     """
     t_start = time.perf_counter()
+    if fit_time_offset is None:  # an estimated offset is refined in the fit (the grid search used wrong parameters)
+        fit_time_offset = isinstance(time_offset, str) and time_offset == "auto"
     fit = [f.strip() for f in (fit.split(",") if isinstance(fit, str) else fit)]
     bad = [f for f in fit if f not in PARAMETERS]
     if bad or not fit:

@@ -321,7 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dt", type=float, default=0.01, help="simulation step of the fit, s")
     s.add_argument("--model", default="linear", choices=["linear", "nonlinear"])
     s.add_argument("--time-offset", default="auto", help="'auto' or seconds (pressure clock - marker clock)")
-    s.add_argument("--fit-time-offset", action="store_true")
+    s.add_argument("--fit-time-offset", action="store_true", default=None,
+                   help="refine the offset in the fit (default with --time-offset auto)")
     s.add_argument("--optimizer", default="lbfgs", choices=["lbfgs", "adam"])
     s.add_argument("--max-iter", type=int, default=60)
     s.add_argument("--checkpoint", default=None, help="optimizer checkpoint file (a rerun resumes)")
