@@ -67,6 +67,7 @@ class FitResult:
     history: list
     seconds: float
     initial: dict
+    presearch: list = dataclasses.field(default_factory=list)  # (E, rms of the frame/offset fit) of the E grid
     simulated: list = dataclasses.field(default_factory=list, repr=False)  # per recording (F, k, 3) model frame
     measured: list = dataclasses.field(default_factory=list, repr=False)  # registered measurements (F, k, 3)
     times: list = dataclasses.field(default_factory=list, repr=False)
@@ -87,6 +88,7 @@ class FitResult:
         out["damping_ratio_mode1"] = self.damping_ratio_mode1
         out["frequency_mode1_hz"] = self.frequency_mode1_hz
         out["initial"] = {k: float(v) for k, v in self.initial.items()}
+        out["young_modulus_presearch"] = [[float(e), float(r)] for e, r in self.presearch]
         out["seconds"] = self.seconds
         return out
 
@@ -103,7 +105,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                    integrator: str = "trapezoidal", simulator: str = "linear", frame: str = "auto",
                    time_offset="auto", fit_time_offset: bool | None = None, max_offset: float = 0.5,
                    optimizer: str = "lbfgs", max_iter: int = 60, learning_rate: float = 0.05, gtol: float = 1e-6,
-                   ftol: float = 1e-9, bounds: dict | None = None, checkpoint=None, progress: bool = True,
+                   ftol: float = 1e-7, bounds: dict | None = None, checkpoint=None, progress: bool = True,
                    compute_std: bool = True) -> FitResult:
     """Fit ``fit`` (subset of alpha, beta, young_modulus) to ``recordings`` (list of :class:`Recording`).
 
@@ -128,6 +130,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
         raise SoftjaxError("the model has no robot description (use FEModel.from_robot)")
     p0 = {"alpha": robot.rayleigh_alpha, "beta": robot.rayleigh_beta, "young_modulus": robot.young_modulus}
     p0.update(initial or {})
+    p_user = dict(p0)
     for k, v in p0.items():
         if not (np.isfinite(v) and v > 0):
             raise SoftjaxError(f"initial {k} = {v!r} must be positive (parameters are fitted in log space)")
@@ -161,7 +164,28 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
         p = params_of(phys)
         return [ro(p, d["Z"]) for d in data]
 
-    # ---- initial frame and offset from a simulation with the initial parameters
+    # ---- coarse global start for E (when fitted and the frame or offset is estimated): the offset and frame
+    # estimates are biased by a wrong stiffness (a faster or slower response shifts the best offset), so
+    # grid-search E over x/÷ 3 with the offset/frame estimate at each value and start from the best
+    presearch = []
+    if "young_modulus" in fit and frame == "auto" and any(o == "auto" for o in offs):
+        best = None
+        for fac in (1 / 3, 1 / 2, 1 / 1.4, 1.0, 1.4, 2.0, 3.0):
+            trial = dict(p0, young_modulus=p0["young_modulus"] * fac)
+            Ys = [np.asarray(y) for y in simulate(trial)]
+            tot = 0.0
+            for r, Y, off in zip(recs, Ys, offs):
+                m = r.markers
+                tot += estimate_frame_and_offset(m.times, m.positions, Y, dt, max_offset=max_offset,
+                                                 offset=None if off == "auto" else float(off))[3] ** 2
+            presearch.append((trial["young_modulus"], float(np.sqrt(tot / len(recs)))))
+            if best is None or tot < best[0]:
+                best = (tot, trial["young_modulus"])
+        p0["young_modulus"] = best[1]
+        lo_hi["young_modulus"] = (lo_hi["young_modulus"][0], lo_hi["young_modulus"][1]) if bounds and \
+            "young_modulus" in bounds else (best[1] / 10.0, best[1] * 10.0)
+
+    # ---- initial frame and offset from a simulation with the (pre-searched) initial parameters
     Y0 = [np.asarray(y) for y in simulate(p0)]
     geo0, taus, methods = [], [], []
     for r, d, Y, off in zip(recs, data, Y0, offs):
@@ -234,7 +258,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
             tau = taus[i] + (g[6] * 1e-2 if fit_time_offset else 0.0)
             s = (d["times"] + tau) / dt
             k0 = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, d["T"] - 1)
-            w = (s - k0)[:, None, None]
+            w = (s - k0.astype(s.dtype))[:, None, None]
             ys = (1 - w) * Y[k0] + w * Y[k0 + 1]
             ym = d["meas"] @ R.T + t
             out.append(((ym - ys) * d["mask"][:, :, None]).reshape(-1))
@@ -281,7 +305,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
         sorted(p0.items())))
     sig = _signature(recs, settings)
     theta = jnp.asarray(theta0)
-    state = opt.init(theta)
+    with jax.numpy_dtype_promotion("standard"):
+        state = opt.init(theta)
     history, it0 = [], 0
     ck = Path(checkpoint) if checkpoint else None
     if ck is not None and ck.exists():
@@ -300,7 +325,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     it = it0
     small = 0
     for it in range(it0 + 1, max_iter + 1):
-        new, state, value, grad = step(theta, state)
+        with jax.numpy_dtype_promotion("standard"):  # optax's L-BFGS mixes int32/int64 counters under x64
+            new, state, value, grad = step(theta, state)
         value = float(value)
         if not np.isfinite(value):
             raise SoftjaxError(f"loss became non-finite at iteration {it} (parameters "
@@ -404,5 +430,6 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                      rmse_m=rmse, max_error_m=maxe, iterations=it, converged=converged, transforms=transforms,
                      time_offsets=offsets_out, offset_method=offset_method, damping_ratio_mode1=zeta,
                      frequency_mode1_hz=f1, not_identifiable=flags, history=history,
-                     seconds=time.perf_counter() - t_start, initial={k: p0[k] for k in PARAMETERS},
+                     seconds=time.perf_counter() - t_start, initial={k: p_user[k] for k in PARAMETERS},
+                     presearch=presearch,
                      simulated=sims, measured=meas_reg, times=[np.asarray(d["times"]) for d in data])
