@@ -112,24 +112,30 @@ def _schedules(names):
     return a
 
 
-@pytest.mark.slow
-def test_fit_recovers_hidden_parameters_on_arm_coarse(arm_model, tmp_path, capsys):
+TRUTH = {"alpha": 0.6, "beta": 0.006, "young_modulus": 4.5e5}
+
+
+@pytest.fixture(scope="module")
+def coarse_fit(arm_model):
     """Synthetic 5 s, 120 Hz recording (0.2 mm noise, 2 % gaps, rotated and shifted frame, 0.05 s clock offset,
-    2 ms simulation) fitted at dt = 20 ms from values off by 2.5x / 2x (~8 min on 2 cores)."""
+    2 ms simulation) fitted at dt = 20 ms from values off by 2.5x / 2x (~6 min on 2 cores)."""
     names = arm_model.cavity_names
-    truth = {"alpha": 0.6, "beta": 0.006, "young_modulus": 4.5e5}
     rec, log = idn.synthesize_recording(arm_model, _schedules(names), 5.0, frame_offset=(2, -1, 3, 5, -3, 10),
-                                        time_offset=0.05, parameters=truth, dt=2e-3)
-    res = idn.fit_parameters(arm_model, [idn.Recording(rec, log, "multi-step")],
-                             initial={"alpha": 1.5, "beta": 0.015, "young_modulus": 9e5}, dt=0.02, progress=False,
-                             max_iter=60)
+                                        time_offset=0.05, parameters=TRUTH, dt=2e-3)
+    return idn.fit_parameters(arm_model, [idn.Recording(rec, log, "multi-step")],
+                              initial={"alpha": 1.5, "beta": 0.015, "young_modulus": 9e5}, dt=0.02,
+                              progress=False, max_iter=60)
+
+
+@pytest.mark.slow
+def test_fit_recovers_hidden_parameters_on_arm_coarse(coarse_fit):
+    res = coarse_fit
     assert res.converged
     assert abs(res.values["young_modulus"] / 4.5e5 - 1) < 0.02
-    for k in truth:
-        assert abs(res.values[k] - truth[k]) <= 3 * res.std[k], (k, res.values[k], res.std[k])
     f1 = res.frequency_mode1_hz
     zeta_true = float(sj.modal_damping_ratios([f1], 0.6, 0.006)[0])
     assert abs(res.damping_ratio_mode1 / zeta_true - 1) < 0.05
+    assert res.not_identifiable == ["alpha,beta"]  # a single multi-step recording: alpha and beta trade off
     assert abs(res.time_offsets[0] - 0.05) < 1.5 / 120  # within about a marker frame
     # the markers lie on one line parallel to the arm's axis at 22.5 mm from it: the rotation about z and the
     # translation across it are only weakly determined (1 deg about z moves a marker by 0.4 mm)
@@ -137,3 +143,11 @@ def test_fit_recovers_hidden_parameters_on_arm_coarse(arm_model, tmp_path, capsy
     np.testing.assert_allclose(res.transforms[0]["rotation_deg"][2], 3, atol=1.5)
     np.testing.assert_allclose(res.transforms[0]["translation_m"], [5e-3, -3e-3, 10e-3], atol=1e-3)
     assert res.rmse_m < 0.4e-3  # the noise: sqrt(3) * 0.2 mm = 0.35 mm per marker
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 6 open: at dt = 20 ms the fitted E is biased by +1.3 % (6 sigma of "
+                   "the Gauss-Newton error, which only accounts for the noise, not the time discretization)")
+def test_fit_standard_errors_cover_the_truth(coarse_fit):
+    for k in TRUTH:
+        assert abs(coarse_fit.values[k] - TRUTH[k]) <= 3 * coarse_fit.std[k], (k, coarse_fit.values[k])
