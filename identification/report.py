@@ -48,18 +48,20 @@ def plot_fit(result, path, marker: int = -1, names=None) -> Path:
     for i in range(n):
         t = result.times[i]
         ym, ys = result.measured[i][:, marker] * 1e3, result.simulated[i][:, marker] * 1e3
+        ref = ys[0].copy()  # positions relative to the simulated start, so that x, y, z share one axis
+        ym, ys = ym - ref, ys - ref
         for c, col in enumerate("xyz"):
             ax[0, i].plot(t, ym[:, c], ".", ms=2, color=f"C{c}", label=f"measured {col}")
             ax[0, i].plot(t, ys[:, c], "-", lw=1, color=f"C{c}", label=f"simulated {col}")
             ax[1, i].plot(t, ym[:, c] - ys[:, c], ".", ms=2, color=f"C{c}")
-        ax[0, i].set_ylabel("position (mm)")
+        ax[0, i].set_ylabel("position - start (mm), model frame")
         ax[0, i].set_title((names[i] if names else f"recording {i + 1}") + " — tip")
         ax[1, i].set_ylabel("residual (mm)")
         ax[1, i].set_xlabel("time (s), marker clock")
         ax[0, i].legend(fontsize=7, ncol=3)
     v = result.values
-    fig.suptitle(f"alpha = {v['alpha']:.4g} 1/s, beta = {v['beta']:.4g} s, E = {v['young_modulus']:.4g} Pa; "
-                 f"RMSE {result.rmse_m * 1e3:.3f} mm")
+    fig.suptitle(f"alpha = {v['alpha']:.4g} 1/s, beta = {v['beta']:.4g} s, E = {v['young_modulus']:.4g} Pa\n"
+                 f"RMSE {result.rmse_m * 1e3:.3f} mm", fontsize=10)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

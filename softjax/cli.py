@@ -318,6 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--marker-units", default="mm", choices=["mm", "m"], help="CSV marker units")
     s.add_argument("--pressure-units", default="Pa", choices=["Pa", "kPa", "mbar", "bar"])
     s.add_argument("--fit", default="alpha,beta,young_modulus")
+    s.add_argument("--initial", action="append", metavar="NAME=VALUE",
+                   help="starting value (default: the robot TOML's), e.g. alpha=1.5; repeatable")
     s.add_argument("--dt", type=float, default=0.01, help="simulation step of the fit, s")
     s.add_argument("--model", default="linear", choices=["linear", "nonlinear"])
     s.add_argument("--time-offset", default="auto", help="'auto' or seconds (pressure clock - marker clock)")
@@ -440,6 +442,31 @@ def cmd_record(args):
     return 0
 
 
+class _StdoutToStderr:
+    """While active, everything written to stdout (Python or C libraries, fd 1) goes to stderr, so that --json
+    output is the only thing on stdout."""
+
+    def __enter__(self):
+        import os
+
+        sys.stdout.flush()
+        self._saved = os.dup(1)
+        os.dup2(2, 1)
+        self._py = sys.stdout
+        sys.stdout = sys.stderr
+        return self
+
+    def __exit__(self, *exc):
+        import os
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
+        sys.stdout = self._py
+        return False
+
+
 def cmd_identify(args):
     import identification as idn
 
@@ -457,9 +484,21 @@ def cmd_identify(args):
         p = idn.read_pressures(pr, robot.actuator_names, units=args.pressure_units)
         recs.append(idn.Recording(m, p, Path(mk).name))
     offset = "auto" if args.time_offset == "auto" else float(args.time_offset)
-    res = idn.fit_parameters(model, recs, fit=args.fit, dt=args.dt, simulator=args.model, time_offset=offset,
-                             fit_time_offset=args.fit_time_offset, optimizer=args.optimizer, max_iter=args.max_iter,
-                             checkpoint=args.checkpoint, progress=not args.quiet and not args.json)
+    initial = {}
+    for item in args.initial or []:
+        k, _, v = item.partition("=")
+        if k not in idn.PARAMETERS:
+            raise SoftjaxError(f"--initial {item}: unknown parameter {k!r} ({', '.join(idn.PARAMETERS)})")
+        try:
+            initial[k] = float(v)
+        except ValueError:
+            raise SoftjaxError(f"--initial {item}: not a number") from None
+    import contextlib
+
+    with (_StdoutToStderr() if args.json else contextlib.nullcontext()):
+        res = idn.fit_parameters(model, recs, fit=args.fit, initial=initial, dt=args.dt, simulator=args.model, time_offset=offset,
+                                 fit_time_offset=args.fit_time_offset, optimizer=args.optimizer, max_iter=args.max_iter,
+                                 checkpoint=args.checkpoint, progress=not args.quiet and not args.json)
     if args.out:
         idn.write_identified_toml(args.robot, {k: res.values[k] for k in res.names}, args.out,
                                   note=", ".join(Path(m).name for m in args.markers))
