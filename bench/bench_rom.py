@@ -23,14 +23,8 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 
-
-def _vm_hwm_mb():
-    """Peak resident memory of this process (VmHWM; getrusage's ru_maxrss is inherited across fork/exec on
-    Linux, so a subprocess started by a large parent would report the parent's peak)."""
-    for line in open("/proc/self/status"):
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+sys.path.insert(0, str(ROOT / "bench"))
+from _common import vm_hwm_mb as _vm_hwm_mb  # noqa: E402
 
 
 def pod_sub(path, max_cols):

@@ -180,13 +180,15 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                                                  offset=None if off == "auto" else float(off))[3] ** 2
             presearch.append((trial["young_modulus"], float(np.sqrt(tot / len(recs)))))
             if best is None or tot < best[0]:
-                best = (tot, trial["young_modulus"])
+                best = (tot, trial["young_modulus"], Ys)
         p0["young_modulus"] = best[1]
-        lo_hi["young_modulus"] = (lo_hi["young_modulus"][0], lo_hi["young_modulus"][1]) if bounds and \
-            "young_modulus" in bounds else (best[1] / 10.0, best[1] * 10.0)
+        if not (bounds and "young_modulus" in bounds):
+            lo_hi["young_modulus"] = (best[1] / 10.0, best[1] * 10.0)
+        Y0 = best[2]
+    else:
+        Y0 = [np.asarray(y) for y in simulate(p0)]
 
-    # ---- initial frame and offset from a simulation with the (pre-searched) initial parameters
-    Y0 = [np.asarray(y) for y in simulate(p0)]
+    # ---- initial frame and offset from the simulation with the (pre-searched) initial parameters
     geo0, taus, methods = [], [], []
     for r, d, Y, off in zip(recs, data, Y0, offs):
         m = r.markers

@@ -71,11 +71,9 @@ def estimate_frame_and_offset(times, measured, Ysim, dt, *, max_offset=0.5, step
     (frame, marker) pairs; the offset with the least residual wins. ``offset`` given: only the transform.
     Returns (R, t, offset, rms_m, method)."""
     vis = np.all(np.isfinite(measured), axis=2)
-    # rotation is determined when the visible points of all frames together span 3-D space: markers on one
-    # line at rest (as on the arm) still fix it once the arm bends in two directions
-    pooled = measured[vis]
-    s = np.linalg.svd(pooled - pooled.mean(0), compute_uv=False) if len(pooled) >= 3 else np.zeros(3)
-    can_rotate = bool(len(pooled) >= 3 and s[2] > 1e-3 * s[0])
+    # rotation is determined when the visible points of all frames together are not on one line: markers on
+    # one line at rest (as on the arm) still fix it once the arm bends
+    can_rotate = non_collinear(measured[vis])
     cands = [float(offset)] if offset is not None else list(
         np.arange(-max_offset, max_offset + 1e-12, step or float(np.median(np.diff(times)))))
     best = None

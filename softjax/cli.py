@@ -17,6 +17,49 @@ import numpy as np
 _PRESSURE_UNITS = {"pa": 1.0, "kpa": 1e3, "mbar": 100.0, "bar": 1e5}
 
 
+class _StdoutToStderr:
+    """While a --json command runs, everything written to stdout (Python or C libraries, fd 1) goes to stderr;
+    :func:`_print_json` writes the one JSON object to the real stdout (contract section 4)."""
+
+    out = None  # file object on the real stdout while active
+
+    def __enter__(self):
+        import os
+
+        sys.stdout.flush()
+        self._py = sys.stdout
+        try:
+            real = self._py.fileno() == 1
+        except (AttributeError, OSError, ValueError):  # replaced stdout (pytest capture, notebooks)
+            real = False
+        self._saved = os.dup(1)
+        os.dup2(2, 1)
+        sys.stdout = sys.stderr
+        _StdoutToStderr.out = os.fdopen(os.dup(self._saved), "w") if real else self._py
+        self._own = real
+        return self
+
+    def __exit__(self, *exc):
+        import os
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        if self._own:
+            _StdoutToStderr.out.close()
+        _StdoutToStderr.out = None
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
+        sys.stdout = self._py
+        return False
+
+
+def _print_json(obj) -> None:
+    """The --json result: the only line on stdout."""
+    stream = _StdoutToStderr.out or sys.stdout
+    stream.write(json.dumps(obj) + "\n")
+    stream.flush()
+
+
 def parse_pressure(text: str) -> tuple[str, float]:
     """'cavity_1=30000' (Pa) or with an explicit unit: 'cavity_1=30kPa', '300mbar', '30000Pa'."""
     from .errors import SoftjaxError
@@ -77,7 +120,7 @@ def cmd_equilibrium(args):
     if args.out:
         write_vtu(args.out, model, res.u, Material(robot.young_modulus, robot.poisson_ratio, robot.density))
     if args.json:
-        print(json.dumps(out))
+        _print_json(out)
     else:
         print(f"converged={out['converged']} iterations={out['iterations']} residual={out['residual']:.3g} "
               f"({res.seconds:.2f} s)")
@@ -108,7 +151,7 @@ def cmd_modes(args):
     lin = linearize(model, res.u, z)
     f, _ = lowest_modes(lin.K, lin.M, args.n)
     if args.json:
-        print(json.dumps({"frequencies_hz": [float(x) for x in f]}))
+        _print_json({"frequencies_hz": [float(x) for x in f]})
     else:
         for i, x in enumerate(f):
             print(f"mode {i + 1:2d}: {x:10.4f} Hz")
@@ -387,7 +430,7 @@ def cmd_reduce(args):
     if args.singular_values:
         np.savetxt(args.singular_values, p.singular_values, header="singular values of S (eq. 14)")
     if args.json:
-        print(json.dumps(info))
+        _print_json(info)
     else:
         print(f"wrote {args.out}: r = {rom.r} ({k} POD vectors of {p.n_snapshots} {p.quantity} snapshots), "
               f"energy captured {100 * rom.energy_fraction:.2f} %, sum of sigma {100 * info['sigma_fraction']:.1f} %, "
@@ -442,31 +485,6 @@ def cmd_record(args):
     return 0
 
 
-class _StdoutToStderr:
-    """While active, everything written to stdout (Python or C libraries, fd 1) goes to stderr, so that --json
-    output is the only thing on stdout."""
-
-    def __enter__(self):
-        import os
-
-        sys.stdout.flush()
-        self._saved = os.dup(1)
-        os.dup2(2, 1)
-        self._py = sys.stdout
-        sys.stdout = sys.stderr
-        return self
-
-    def __exit__(self, *exc):
-        import os
-
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os.dup2(self._saved, 1)
-        os.close(self._saved)
-        sys.stdout = self._py
-        return False
-
-
 def cmd_identify(args):
     import identification as idn
 
@@ -493,19 +511,16 @@ def cmd_identify(args):
             initial[k] = float(v)
         except ValueError:
             raise SoftjaxError(f"--initial {item}: not a number") from None
-    import contextlib
-
-    with (_StdoutToStderr() if args.json else contextlib.nullcontext()):
-        res = idn.fit_parameters(model, recs, fit=args.fit, initial=initial, dt=args.dt, simulator=args.model, time_offset=offset,
-                                 fit_time_offset=args.fit_time_offset, optimizer=args.optimizer, max_iter=args.max_iter,
-                                 checkpoint=args.checkpoint, progress=not args.quiet and not args.json)
+    res = idn.fit_parameters(model, recs, fit=args.fit, initial=initial, dt=args.dt, simulator=args.model, time_offset=offset,
+                             fit_time_offset=args.fit_time_offset, optimizer=args.optimizer, max_iter=args.max_iter,
+                             checkpoint=args.checkpoint, progress=not args.quiet and not args.json)
     if args.out:
         idn.write_identified_toml(args.robot, {k: res.values[k] for k in res.names}, args.out,
                                   note=", ".join(Path(m).name for m in args.markers))
     if args.plot:
         idn.plot_fit(res, args.plot, names=[r.name for r in recs])
     if args.json:
-        print(json.dumps(res.to_json()))
+        _print_json(res.to_json())
     else:
         for k in res.names:
             print(f"{k:14s} = {res.values[k]:.6g} +- {res.std[k]:.2g}  (from {res.initial[k]:.4g})")
@@ -525,6 +540,9 @@ def main(argv=None) -> int:
     from .errors import SoftjaxError
 
     try:
+        if getattr(args, "json", False):
+            with _StdoutToStderr():
+                return int(args.func(args) or 0)
         return int(args.func(args) or 0)
     except SoftjaxError as exc:
         if args.debug:

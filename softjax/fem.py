@@ -60,13 +60,6 @@ def _tet_energy(xe, dm_inv, vol, mu, lam):
     return vol * neo_hookean_density(ds @ dm_inv, mu, lam)
 
 
-def _tet_energy_and_jacobian(xe, dm_inv, vol, mu, lam):
-    """(energy, J) of one tet: J = det F, returned with the energy so one pass gives both."""
-    x = xe.reshape(4, 3)
-    F = (x[1:] - x[0]).T @ dm_inv
-    return vol * neo_hookean_density(F, mu, lam), jnp.linalg.det(F)
-
-
 def _tri_volume(xt):
     """Signed volume contribution (1/6) x_a . (x_b x x_c) of one oriented triangle, flat (9,) input."""
     x = xt.reshape(3, 3)
@@ -325,19 +318,6 @@ class FEModel:
         def residual(u, material, z, g):
             return jax.grad(energy)(u, material, z, g)
 
-        def energy_and_min_jacobian(u, material, z, g):
-            mu, lam = lame(material.young_modulus, material.poisson_ratio)
-            xe = positions_flat(u)[tet_dofs_j]
-            e, J = jax.vmap(_tet_energy_and_jacobian, in_axes=(0, 0, 0, None, None))(xe, dm_inv, vol, mu, lam)
-            e = jnp.sum(e) - jnp.dot(gravity_force(material, g), u)
-            if has_tri:
-                e = e - jnp.dot(jnp.asarray(z), cavity_volumes(u))
-            return e, jnp.min(J)
-
-        def residual_and_min_jacobian(u, material, z, g):
-            """Force residual and the smallest element det F from one forward pass."""
-            return jax.grad(energy_and_min_jacobian, has_aux=True)(u, material, z, g)
-
         def actuation_matrix(u):
             if not has_tri:
                 return jnp.zeros((0, n))
@@ -357,7 +337,6 @@ class FEModel:
         self.internal_energy = jax.jit(internal_energy)
         self.energy = jax.jit(energy)
         self.residual = jax.jit(residual)
-        self.residual_and_min_jacobian = jax.jit(residual_and_min_jacobian)
         # (energy, residual): the energy is +inf iff an element is inverted (J <= 0), a cheaper inversion test
         self.energy_and_residual = jax.jit(jax.value_and_grad(energy))
         self.gravity_force = jax.jit(gravity_force)

@@ -58,7 +58,7 @@ def test_pod_bases_are_orthonormal_and_span_is_exact():
         T = p.truncated(12)
         G = T.T @ (M @ T) if ip == "mass" else T.T @ T
         np.testing.assert_allclose(G, np.eye(12), atol=1e-10)
-        assert p.energy_fraction(12) == pytest.approx(1.0, abs=1e-12) if ip == "euclidean" else True
+        assert p.energy_fraction(12) == pytest.approx(1.0, abs=1e-10)  # rank-12 data: all energy in 12 vectors
         s = S[:, 5]
         proj = T @ (T.T @ (M @ s)) if ip == "mass" else T @ (T.T @ s)
         np.testing.assert_allclose(proj, s, atol=1e-10 * np.abs(s).max())
