@@ -175,9 +175,13 @@ class LinearSimulator:
         return factorize(self.K.tocsc()).solve(self.Ht @ (np.asarray(z) - self.lin.z0))
 
     def run(self, schedule: PressureSchedule, duration: float, *, initial="equilibrium", d0=None, v0=None,
-            stride: int | None = None, progress: bool = False) -> Trajectory:
+            stride: int | None = None, progress: bool = False, feedback=None) -> Trajectory:
         """Integrate over ``duration`` s. ``initial``: "equilibrium" (linear static response to z(0)),
-        "reference" (d = 0, the linearization point), "rest" (undeformed: d = rest - q0), or give d0/v0."""
+        "reference" (d = 0, the linearization point), "rest" (undeformed: d = rest - q0), or give d0/v0.
+
+        ``feedback(t, markers) -> z``: closed loop. Called before each step with the time and marker positions
+        (markers, 3) at the start of the step; returns the pressures (Pa) for the step, replacing the schedule's
+        (which then only gives z(0)). A sampled controller holds its output between samples."""
         t_start = time.perf_counter()
         lin = self.lin
         _check_schedule(schedule, lin.actuator_names)
@@ -207,6 +211,8 @@ class LinearSimulator:
         al, be = lin.alpha, lin.beta
         cd, ck = g1 * h, b1 * h * h
         for k in range(1, nsteps + 1):
+            if feedback is not None:
+                U[k] = np.asarray(feedback(times[k - 1], Y[k - 1].reshape(-1, 3)), dtype=np.float64) - lin.z0
             vs = v + (g0 * h) * a
             ds = d + h * v + (b0 * h * h) * a
             if not rayleigh:
@@ -310,9 +316,10 @@ class NonlinearSimulator:
         self.S = self._solver.factorize(S)
 
     def run(self, schedule: PressureSchedule, duration: float, *, initial="equilibrium", u0=None, v0=None,
-            stride: int | None = None, progress: bool = False) -> Trajectory:
+            stride: int | None = None, progress: bool = False, feedback=None) -> Trajectory:
         """Integrate over ``duration`` s. ``initial``: "equilibrium" (static equilibrium under gravity and z(0)),
-        "rest" (undeformed, released under gravity), or give ``u0``/``v0`` (free displacements / velocities)."""
+        "rest" (undeformed, released under gravity), or give ``u0``/``v0`` (free displacements / velocities).
+        ``feedback(t, markers) -> z``: closed loop, as in :meth:`LinearSimulator.run`."""
         from .equilibrium import solve_equilibrium
 
         t_start = time.perf_counter()
@@ -339,6 +346,8 @@ class NonlinearSimulator:
         keep, refac, since_refac = [], 0, 0
         bar = _progress(nsteps, progress, "nonlinear")
         for k in range(1, nsteps + 1):
+            if feedback is not None:
+                Z[k] = np.asarray(feedback(times[k - 1], Y[k - 1]), dtype=np.float64)
             z1 = Z[k]
             vs = v + (g0 * h) * a
             us = u + h * v + (b0 * h * h) * a
