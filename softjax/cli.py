@@ -333,6 +333,37 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_reduce)
 
+    s = sub.add_parser("synthesize", help="certified reduced feedback + observer from a ROM (LMIs, eqs. 17-20)")
+    s.add_argument("robot", help="robot TOML (the linearization point: gravity equilibrium, z = 0)")
+    s.add_argument("--rom", required=True, help="ROM file from softjax reduce (galerkin projection)")
+    s.add_argument("--out", required=True, help="controller file (.npz)")
+    s.add_argument("--dt", type=float, default=0.01, help="control period in s (default 0.01 = 100 Hz)")
+    s.add_argument("--rate-fraction", type=float, default=0.5,
+                   help="certified full-order decay rate as a fraction of the open-loop energy bound")
+    s.add_argument("--input-weight", type=float, default=100.0, help="LQR weight on (pressure / max_pressure)^2")
+    s.add_argument("--position-scale", type=float, default=1e-3, help="LQR marker position scale in m")
+    s.add_argument("--noise", type=float, default=1e-4, help="marker noise level for the observer, m")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    s.set_defaults(func=cmd_synthesize)
+
+    s = sub.add_parser("experiment", help="closed- vs open-loop experiment on the full-order plant (Table I)")
+    s.add_argument("robot", help="robot TOML")
+    s.add_argument("--controller", required=True, help="controller file from softjax synthesize")
+    s.add_argument("--task", required=True, choices=["to-rest", "to-curled", "circle"])
+    s.add_argument("--plant", default="linear", choices=["linear", "nonlinear"])
+    s.add_argument("--duration", type=float, default=None, help="s (default 8 for poses, 3 periods for circle)")
+    s.add_argument("--dt", type=float, default=None, help="plant time step in s (default: control period)")
+    s.add_argument("--target", default=None, help="curled tip target x,y,z in m (default: inverse statics of "
+                   "half the lateral reach)")
+    s.add_argument("--radius", type=float, default=None, help="circle radius in m")
+    s.add_argument("--period", type=float, default=4.0, help="circle period in s")
+    s.add_argument("--noise", type=float, default=0.0, help="marker noise (std, m) seen by the controller")
+    s.add_argument("--plot", default=None, help="write a figure (PNG)")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    s.set_defaults(func=cmd_experiment)
+
     s = sub.add_parser("record", help="synthetic motion-capture recording (C3D or CSV in mm) + pressure log")
     s.add_argument("robot", help="robot TOML")
     s.add_argument("--schedule", required=True, help="CSV time_s,<actuator>,...")
@@ -435,6 +466,78 @@ def cmd_reduce(args):
         print(f"wrote {args.out}: r = {rom.r} ({k} POD vectors of {p.n_snapshots} {p.quantity} snapshots), "
               f"energy captured {100 * rom.energy_fraction:.2f} %, sum of sigma {100 * info['sigma_fraction']:.1f} %, "
               f"stable={info['stable']}")
+    return 0
+
+
+def _robot_linearization(path):
+    from .equilibrium import solve_equilibrium
+    from .fem import FEModel
+    from .linearize import linearize
+    from .robot import load_robot
+
+    robot = load_robot(path)
+    model = FEModel.from_robot(robot)
+    eq = solve_equilibrium(model, None, np.zeros(model.m), np.asarray(robot.gravity))
+    return robot, model, linearize(model, eq.u)
+
+
+def cmd_synthesize(args):
+    from .control import synthesize
+    from .errors import SoftjaxError
+    from .rom import load_rom
+
+    t0 = time.perf_counter()
+    robot, model, lin = _robot_linearization(args.robot)
+    rom = load_rom(args.rom)
+    if rom.basis.shape[0] != lin.n:
+        raise SoftjaxError(f"{args.rom}: ROM basis has {rom.basis.shape[0]} DOFs, {args.robot} has {lin.n}")
+    if list(rom.actuator_names) and list(rom.actuator_names) != list(lin.actuator_names):
+        raise SoftjaxError(f"{args.rom}: ROM actuators {rom.actuator_names} differ from the robot's")
+    ctrl = synthesize(lin, rom, dt=args.dt, rate_fraction=args.rate_fraction, z_max=robot.max_pressures,
+                      position_scale=args.position_scale, input_weight=args.input_weight, noise=args.noise,
+                      verbose=not args.json)
+    ctrl.save(args.out)
+    info = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in ctrl.info.items()}
+    info.update(out=str(args.out), r=ctrl.r, m=int(ctrl.L.shape[0]), seconds=time.perf_counter() - t0)
+    if args.json:
+        _print_json(info)
+    else:
+        print(f"wrote {args.out}: L {ctrl.L.shape[0]} x {ctrl.r}, certified full-order decay rate "
+              f"{info['certified_rate']:.4f} 1/s (open-loop bound {info['open_loop_rate']:.4f}), observer pole "
+              f"radius {info['observer_rho']:.3f}; synthesis {info['seconds_total']:.1f} s")
+    return 0
+
+
+def cmd_experiment(args):
+    from .control import load_controller
+    from .errors import SoftjaxError
+    from .experiments import plot_experiment, run_experiment
+    from .fem import Material
+
+    ctrl = load_controller(args.controller)
+    robot, model, lin = _robot_linearization(args.robot)
+    if ctrl.L.shape[0] != lin.H.shape[0] or ctrl.rom is None or ctrl.rom.basis.shape[0] != lin.n:
+        raise SoftjaxError(f"{args.controller}: controller does not match {args.robot} "
+                           f"({ctrl.L.shape[0]} inputs; robot has {lin.H.shape[0]} cavities, {lin.n} DOFs)")
+    target = _floats(args.target, 3, "--target") if args.target else None
+    res = run_experiment(lin, ctrl, args.task, args.plant, model=model,
+                         material=Material(robot.young_modulus, robot.poisson_ratio, robot.density),
+                         dt=args.dt, duration=args.duration, target=target, radius=args.radius,
+                         period=args.period, noise=args.noise, progress=not args.json)
+    if args.plot:
+        plot_experiment(res, args.plot)
+    if args.json:
+        _print_json(res.to_json())
+    else:
+        m = res.metrics
+        for name in ("open_loop", "closed_loop"):
+            r = m[name]
+            ts = "never" if r["settling_time_s"] is None else f"{r['settling_time_s']:.2f} s"
+            print(f"{name:12s} ITAE {r['itae'] * 1e3:9.4f} mm s^2   3% settling {ts:>8s}   max error "
+                  f"{r['max_error_m'] * 1e3:.3f} mm")
+        imp = m["improvement_percent"]
+        print("improvement  ITAE " + ("n/a" if imp["itae"] is None else f"{imp['itae']:.1f} %") + ", settling "
+              + ("n/a" if imp["settling_time"] is None else f"{imp['settling_time']:.1f} %"))
     return 0
 
 

@@ -56,7 +56,8 @@ __all__ = [
     "ControlError", "InfeasibleLMI", "energy_matrices", "max_energy_coupling", "choose_energy_coupling",
     "open_loop_rate", "reduced_certificate", "certified_gain", "direct_certificate_lmi", "lqr_gain",
     "design_observer", "Controller", "synthesize", "load_controller", "closed_loop_rightmost",
-    "sampled_closed_loop_eigenvalues",
+    "sampled_closed_loop_eigenvalues", "ExtendedCertificate", "extended_certificate", "certify_gain",
+    "full_order_certificate", "reduced_certificate_value",
 ]
 
 
@@ -212,9 +213,11 @@ def reduced_certificate(lin, test_basis, e: float, rate: float, *, solver: str =
 def _solve(prob, what):
     import cvxpy as cp
 
+    opts = {"CLARABEL": dict(tol_feas=1e-7, tol_gap_abs=1e-7, tol_gap_rel=1e-7), "SCS": dict(eps=1e-7, max_iters=20000)}
+    last = None
     for solver in ("CLARABEL", "SCS"):
         try:
-            prob.solve(solver=solver)
+            prob.solve(solver=solver, **opts[solver])
         except (cp.error.SolverError, Exception) as exc:  # noqa: BLE001 — try the fallback solver
             last = exc
             continue
@@ -247,6 +250,15 @@ def certified_gain(cert: ReducedCertificate, L_des, *, margin: float = 1e-6) -> 
                "relative_distance": float(prob.value / max(np.linalg.norm(Ltd), 1e-300)), "solver": solver}
 
 
+def _affine(C0, mats, x):
+    """C0 + sum_k x[k] mats[k] as a cvxpy expression (fast canonicalization: one sparse coefficient matrix)."""
+    import cvxpy as cp
+
+    n = C0.shape[0]
+    Mcoef = sp.csr_matrix(np.stack([Mk.reshape(-1) for Mk in mats], axis=1))
+    return C0 + cp.reshape(Mcoef @ x, (n, n), order="C")
+
+
 def direct_certificate_lmi(lin, test_basis, e: float, rate: float, L_des, *, cert=None):
     """The same problem with the full 2n x 2n LMI (dense; small models only, for verification):
     min ||L - L_des|| (same scaling) s.t. Q0 + 2 g P_e - G L Phi^T - Phi L^T G^T <= 0."""
@@ -259,14 +271,23 @@ def direct_certificate_lmi(lin, test_basis, e: float, rate: float, L_des, *, cer
     Qg = (Q0 + 2 * rate * P).toarray()
     G, Phi = _U(lin, test_basis, e)
     m, r = G.shape[1], Phi.shape[1]
-    Lt = cp.Variable((m, r))
-    L = cp.multiply(Lt, 1.0 / np.outer(cert.s_g, cert.s_phi))
-    N = Qg - G @ L @ Phi.T - Phi @ L.T @ G.T
-    sc = np.abs(Qg).max()
-    Ltd = cert.s_g[:, None] * np.asarray(L_des) * cert.s_phi[None, :]
-    prob = cp.Problem(cp.Minimize(cp.norm(Lt - Ltd, "fro")), [0.5 * (N + N.T) / sc << 0])
+    dq = 1.0 / np.sqrt(np.abs(np.diag(Qg)))  # congruence scaling: N <= 0 <=> diag(dq) N diag(dq) <= 0
+    Qg = dq[:, None] * Qg * dq[None, :]
+    G, Phi = dq[:, None] * G, dq[:, None] * Phi
+    sc = 1.0
+    mats = []
+    for i in range(m):
+        for j in range(r):
+            c = 1.0 / (cert.s_g[i] * cert.s_phi[j])
+            O = np.outer(G[:, i], Phi[:, j]) * c
+            mats.append(-(O + O.T) / sc)
+    x = cp.Variable(m * r)
+    N = _affine(Qg / sc, mats, x)
+    Ltd = (cert.s_g[:, None] * np.asarray(L_des) * cert.s_phi[None, :]).reshape(-1)
+    prob = cp.Problem(cp.Minimize(cp.norm(x - Ltd)), [0.5 * (N + N.T) << 0])
     _solve(prob, "direct certificate LMI")
-    return np.asarray(Lt.value) / np.outer(cert.s_g, cert.s_phi), float(prob.value)
+    Lt = np.asarray(x.value).reshape(m, r)
+    return Lt / np.outer(cert.s_g, cert.s_phi), float(prob.value)
 
 
 # --------------------------------------------------------------------------------------------- LQR + observer
@@ -388,6 +409,7 @@ class Controller:
     rom: object = None
     info: dict = dataclasses.field(default_factory=dict)
     disturbance_compensation: bool = False
+    P_d: np.ndarray | None = None  # reduced part of the certificate's Lyapunov matrix (physical units)
 
     def __post_init__(self):
         self.reset()
@@ -447,6 +469,8 @@ class Controller:
         arrays = dict(L=self.L, F=self.F, Aa=self.Aa, Ba=self.Ba, Ca=self.Ca, y0=self.y0, z0=self.z0,
                       z_max=self.z_max, h=self.h, Bv_pinv=self.Bv_pinv,
                       disturbance_compensation=self.disturbance_compensation)
+        if self.P_d is not None:
+            arrays["P_d"] = self.P_d
         for k, v in self.info.items():
             if isinstance(v, (int, float, np.floating, np.integer, bool)):
                 arrays[f"info_{k}"] = v
@@ -480,7 +504,8 @@ def load_controller(path) -> Controller:
     info = {k[5:]: v.item() for k, v in raw.items() if k.startswith("info_")}
     return Controller(L=raw["L"], F=raw["F"], Aa=raw["Aa"], Ba=raw["Ba"], Ca=raw["Ca"], y0=raw["y0"],
                       z0=raw["z0"], z_max=raw["z_max"], h=float(raw["h"]), Bv_pinv=raw["Bv_pinv"], rom=rom,
-                      info=info, disturbance_compensation=bool(raw.get("disturbance_compensation", False)))
+                      info=info, disturbance_compensation=bool(raw.get("disturbance_compensation", False)),
+                      P_d=raw.get("P_d"))
 
 
 def synthesize(lin, rom, *, dt: float = 0.01, e: float | None = None, rate_fraction: float = 0.5,
@@ -546,7 +571,7 @@ def synthesize(lin, rom, *, dt: float = 0.01, e: float | None = None, rate_fract
     Bv = rom.B[: rom.k]
     info["seconds_total"] = time.perf_counter() - t_all
     return Controller(L=L, F=F, Aa=Aa, Ba=Ba, Ca=Ca, y0=np.asarray(rom.y0), z0=np.asarray(rom.z0), z_max=z_max,
-                      h=float(dt), Bv_pinv=np.linalg.pinv(Bv), rom=rom, info=info)
+                      h=float(dt), Bv_pinv=np.linalg.pinv(Bv), rom=rom, info=info, P_d=Pd)
 
 
 # --------------------------------------------------------------------------------------------- verification
@@ -745,3 +770,30 @@ def certify_gain(cert: ExtendedCertificate, rom, L, *, margin: float = 1e-7):
     s_p = cert.s[cert.m:cert.m + r]
     P_phys = np.asarray(Pd.value) / np.outer(s_p, s_p)
     return tv >= margin, tv, P_phys
+
+
+def full_order_certificate(lin, rom, e: float, rate: float, L, P_d) -> tuple[float, float]:
+    """Independent dense check of the extended certificate (small models only): (max eig of the congruence-scaled
+    A_cl^T P + P A_cl + 2 g P, min eig of the scaled P) for P = P_e + Phi P_d Phi^T; certified iff (<= 0, > 0)."""
+    n = lin.n
+    if 2 * n > 3000:
+        raise ControlError(f"dense full-order check refused for 2n = {2 * n} > 3000")
+    A, B, _ = lin.dense_state_space(max_n=1500)
+    P, _ = energy_matrices(lin, e)
+    _, Phi = _U(lin, rom.test_basis, e)
+    Pm = P.toarray() + Phi @ np.asarray(P_d) @ Phi.T
+    Acl = A - B @ np.asarray(L) @ Phi.T
+    N = Acl.T @ Pm + Pm @ Acl + 2 * rate * Pm
+    dn = 1.0 / np.sqrt(np.abs(np.diag(N)))
+    dp = 1.0 / np.sqrt(np.abs(np.diag(Pm)))
+    return (float(np.linalg.eigvalsh(0.5 * (N + N.T) * np.outer(dn, dn)).max()),
+            float(np.linalg.eigvalsh(0.5 * (Pm + Pm.T) * np.outer(dp, dp)).min()))
+
+
+def reduced_certificate_value(cert: "ExtendedCertificate", rom, L, P_d) -> float:
+    """Smallest eigenvalue of the reduced extended certificate matrix for a given (L, physical P_d)."""
+    import cvxpy as cp
+
+    s_p = cert.s[cert.m:cert.m + cert.r]
+    Mx, _ = _extended_lmi(cert, rom, np.asarray(L, dtype=np.float64), cp.Constant(np.outer(s_p, s_p) * P_d))
+    return float(np.linalg.eigvalsh(Mx.value).min())

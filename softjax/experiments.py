@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import SoftjaxError
 
-__all__ = ["inverse_statics", "tracking_metrics", "curled_target", "ExperimentResult", "run_experiment",
+__all__ = ["inverse_statics", "tracking_metrics", "curled_target", "ExperimentResult", "run_experiment", "plot_experiment",
            "TASKS", "PLANTS"]
 
 TASKS = ("to-rest", "to-curled", "circle")
@@ -85,6 +85,7 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
             p = np.asarray(model.marker_positions(u))[i]
             err = float(np.linalg.norm(p - target))
             info.update(iterations=it, error_m=err)
+            info.setdefault("history", []).append(err)
             if err <= tol:
                 break
             z = solve(p, z)
@@ -95,8 +96,9 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
 
 
 def curled_target(lin, *, z_max=None, fraction: float = 0.5, azimuth_deg: float = 30.0):
-    """A default "curled" tip target: ``fraction`` of the lateral tip travel obtained by pressurizing, at z_max,
-    the cavities that push the tip towards a direction rotated ``azimuth_deg`` from the strongest cavity's."""
+    """A default reachable "curled" tip target: the linear static tip position for the pressures
+    fraction * z_max * max(0, cos(angle)) on every cavity, the angle being between the cavity's lateral tip push and
+    a direction ``azimuth_deg`` from the strongest cavity's (so two neighbouring cavity columns share the work)."""
     m = lin.H.shape[0]
     z_max = np.full(m, 40e3) if z_max is None else np.broadcast_to(np.asarray(z_max, dtype=np.float64), (m,))
     i = _tip_index(list(lin.marker_names))
@@ -106,10 +108,10 @@ def curled_target(lin, *, z_max=None, fraction: float = 0.5, azimuth_deg: float 
     a = np.deg2rad(azimuth_deg)
     d0 = lat[:, j] / np.linalg.norm(lat[:, j])
     u = np.array([np.cos(a) * d0[0] - np.sin(a) * d0[1], np.sin(a) * d0[0] + np.cos(a) * d0[1]])
-    sel = (lat.T @ u) > 0.3 * np.linalg.norm(lat, axis=0)
-    reach = float(u @ (lat[:, sel].sum(axis=1)))
+    cos = (lat.T @ u) / np.maximum(np.linalg.norm(lat, axis=0), 1e-300)
+    z = fraction * z_max * np.clip(cos, 0.0, None)
     tip0 = np.asarray(lin.markers_q0).reshape(-1, 3)[i]
-    return tip0 + fraction * reach * np.array([u[0], u[1], 0.0])
+    return tip0 + J @ z
 
 
 def tracking_metrics(times, tip, ref, *, settle: bool = True, after: float = 0.0) -> dict:
@@ -321,3 +323,40 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
     return ExperimentResult(task, plant, times, ref, tr_o.markers[:, tip_i], tr_c.markers[:, tip_i], zc,
                             np.array(ctrl.log_t), sched.sample(times), metrics, time.perf_counter() - t_start,
                             tr_o.markers, tr_c.markers, tr_c.states_u)
+
+
+def plot_experiment(res: ExperimentResult, path, *, title: str | None = None):
+    """Tip position (mm, relative to the reference at t = 0) open vs closed loop, the error, and the closed-loop
+    pressures (kPa), like the paper's Figs. 7-9."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = res.times
+    o = res.reference[0]
+    fig, ax = plt.subplots(3, 1, figsize=(7.5, 8.5), sharex=True)
+    for j, (c, col) in enumerate(zip("xyz", ("tab:red", "tab:blue", "tab:olive"))):
+        ax[0].plot(t, (res.open_tip[:, j] - o[j]) * 1e3, "--", color=col, lw=1, label=f"{c} open loop")
+        ax[0].plot(t, (res.closed_tip[:, j] - o[j]) * 1e3, "-", color=col, lw=1.5, label=f"{c} closed loop")
+        ax[0].plot(t, (res.reference[:, j] - o[j]) * 1e3, ":", color="k", lw=0.8)
+    ax[0].set_ylabel("tip position - reference(0) [mm]")
+    ax[0].legend(ncol=3, fontsize=7)
+    eo = np.linalg.norm(res.open_tip - res.reference, axis=1) * 1e3
+    ec = np.linalg.norm(res.closed_tip - res.reference, axis=1) * 1e3
+    ax[1].plot(t, eo, "--", label="open loop")
+    ax[1].plot(t, ec, label="closed loop")
+    if res.task != "circle":
+        ax[1].axhline(0.03 * eo[0], color="gray", lw=0.8, ls=":", label="3 % band")
+    ax[1].set_ylabel("tip error |e| [mm]")
+    ax[1].legend(fontsize=8)
+    ax[2].step(res.sample_times, res.closed_pressures / 1e3, where="post", lw=0.8)
+    ax[2].set_ylabel("closed-loop pressures [kPa]")
+    ax[2].set_xlabel("time [s]")
+    m = res.metrics
+    fig.suptitle(title or f"{res.task}, {res.plant} full-order plant: ITAE "
+                 f"{m['open_loop']['itae'] * 1e3:.3g} -> {m['closed_loop']['itae'] * 1e3:.3g} mm s^2")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
