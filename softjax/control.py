@@ -418,6 +418,11 @@ class Controller:
     def r(self) -> int:
         return self.L.shape[1]
 
+    def __getstate__(self):  # picklable (stage cache): drop the run-time reference callable and logs
+        d = self.__dict__.copy()
+        d.update(reference=None, _z=None, _next=0.0, log_t=[], log_z=[], log_xi=[])
+        return d
+
     def reset(self, xi0=None, reference=None):
         self.xi = np.zeros(self.Aa.shape[0]) if xi0 is None else np.array(xi0, dtype=np.float64)
         self.reference = reference

@@ -160,7 +160,7 @@ class ExperimentResult:
     seconds: float
     open_markers: np.ndarray | None = None
     closed_markers: np.ndarray | None = None
-    closed_states_u: np.ndarray | None = None
+    closed_trajectory: object = None  # dynamics.Trajectory (states every keep_states steps, for VTU series)
 
     def to_json(self) -> dict:
         return self.metrics
@@ -183,7 +183,7 @@ def _plant(lin, plant, dt, model=None, material=None):
 def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, material=None, dt: float | None = None,
                    duration: float | None = None, z_curled=None, target=None, radius: float | None = None,
                    period: float = 4.0, periods: int = 2, noise: float = 0.0, seed: int = 0,
-                   progress: bool = False, keep_states: bool = False) -> ExperimentResult:
+                   progress: bool = False, keep_states: int | None = None) -> ExperimentResult:
     """One experiment, open loop and closed loop, on the full-order plant (eq. 19 linear, eq. 1 nonlinear).
 
     to-rest: start at the plant's equilibrium under z_curled, command z = 0 (rest); to-curled: start at rest,
@@ -293,7 +293,7 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         def fb(t, y):  # noqa: F811
             return base(t, np.asarray(y) + noise * rng.standard_normal(np.shape(y)))
 
-    tr_c = sim.run(sched, duration, progress=progress, feedback=fb, stride=1 if keep_states else None, **kw)
+    tr_c = sim.run(sched, duration, progress=progress, feedback=fb, stride=keep_states, **kw)
     times = tr_o.times
     if ref_fn is None:
         ref = np.repeat(y_target[tip_i][None, :], len(times), axis=0)
@@ -322,7 +322,7 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         metrics["period_s"] = float(period)
     return ExperimentResult(task, plant, times, ref, tr_o.markers[:, tip_i], tr_c.markers[:, tip_i], zc,
                             np.array(ctrl.log_t), sched.sample(times), metrics, time.perf_counter() - t_start,
-                            tr_o.markers, tr_c.markers, tr_c.states_u)
+                            tr_o.markers, tr_c.markers, tr_c if keep_states else None)
 
 
 def plot_experiment(res: ExperimentResult, path, *, title: str | None = None):

@@ -226,3 +226,14 @@ def test_synthesize_and_experiment_cli(arm_ctrl, tmp_path, capsys):
     assert (tmp_path / "fig.png").stat().st_size > 10_000
     assert cli_main(["experiment", robot, "--controller", str(tmp_path / "missing.npz"), "--task", "to-rest"]) != 0
     assert "not found" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["to-rest", "to-curled"])
+def test_closed_loop_beats_open_loop_on_arm_nonlinear(arm_model, arm_ctrl, task):
+    lin, rom, ctrl = arm_ctrl
+    res = X.run_experiment(lin, ctrl, task, "nonlinear", model=arm_model, material=sj.Material(4.5e5, 0.45, 1070.0),
+                           duration=8.0)
+    m = res.metrics
+    assert m["closed_loop"]["itae"] < 0.5 * m["open_loop"]["itae"]
+    assert m["closed_loop"]["settling_time_s"] < 0.6 * m["open_loop"]["settling_time_s"]

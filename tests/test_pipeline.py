@@ -1,0 +1,39 @@
+"""The reproduce pipeline's stage cache: a rerun skips finished stages, a killed run resumes where it stopped,
+changed settings or upstream results invalidate downstream stages."""
+
+import pytest
+
+from softjax.pipeline import StageCache
+
+
+def test_stage_cache_resume_and_invalidation(tmp_path):
+    calls = []
+
+    def stage(name, value, fail=False):
+        def fn():
+            calls.append(name)
+            if fail:
+                raise KeyboardInterrupt  # the run is killed inside this stage
+            return value
+        return fn
+
+    c = StageCache(tmp_path, "base")
+    assert c.run("a", {"x": 1}, stage("a", 1)) == 1
+    with pytest.raises(KeyboardInterrupt):
+        c.run("b", {}, stage("b", 2, fail=True), deps=("a",))
+    assert not list(tmp_path.glob("b-*"))  # nothing half-written
+    c2 = StageCache(tmp_path, "base")  # rerun: a is cached, b resumes
+    assert c2.run("a", {"x": 1}, stage("a", 1)) == 1
+    assert c2.run("b", {}, stage("b", 2), deps=("a",)) == 2
+    assert calls == ["a", "b", "b"] and c2.cached == {"a": True, "b": False}
+    c3 = StageCache(tmp_path, "base")  # nothing changed: everything cached
+    c3.run("a", {"x": 1}, stage("a", 1))
+    c3.run("b", {}, stage("b", 2), deps=("a",))
+    assert calls == ["a", "b", "b"]
+    c4 = StageCache(tmp_path, "base")  # a's settings changed: a and its dependent b recompute
+    assert c4.run("a", {"x": 2}, stage("a", 10)) == 10
+    assert c4.run("b", {}, stage("b", 20), deps=("a",)) == 20
+    assert calls == ["a", "b", "b", "a", "b"]
+    c5 = StageCache(tmp_path, "other-source")  # new code (source hash in the base key): recompute
+    c5.run("a", {"x": 2}, stage("a", 10))
+    assert calls[-1] == "a"
