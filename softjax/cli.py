@@ -335,7 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("synthesize", help="certified reduced feedback + observer from a ROM (LMIs, eqs. 17-20)")
     s.add_argument("robot", help="robot TOML (the linearization point: gravity equilibrium, z = 0)")
-    s.add_argument("--rom", required=True, help="ROM file from softjax reduce (galerkin projection)")
+    s.add_argument("--rom", required=True, help="ROM file from softjax reduce: its basis T, projected (Galerkin) "
+                   "on ROBOT.toml's linearization")
     s.add_argument("--out", required=True, help="controller file (.npz)")
     s.add_argument("--dt", type=float, default=0.01, help="control period in s (default 0.01 = 100 Hz)")
     s.add_argument("--rate-fraction", type=float, default=0.5,
@@ -493,6 +494,11 @@ def cmd_synthesize(args):
         raise SoftjaxError(f"{args.rom}: ROM basis has {rom.basis.shape[0]} DOFs, {args.robot} has {lin.n}")
     if list(rom.actuator_names) and list(rom.actuator_names) != list(lin.actuator_names):
         raise SoftjaxError(f"{args.rom}: ROM actuators {rom.actuator_names} differ from the robot's")
+    # the ROM file gives the basis T; the reduced model (eq. 12) is rebuilt on ROBOT.toml's own linearization, so
+    # an identified robot (softjax identify --out) gets a controller for its identified model
+    from .rom import reduce_linearization
+
+    rom = reduce_linearization(lin, rom.basis, rom.r)
     ctrl = synthesize(lin, rom, dt=args.dt, rate_fraction=args.rate_fraction, z_max=robot.max_pressures,
                       position_scale=args.position_scale, input_weight=args.input_weight, noise=args.noise,
                       verbose=not args.json)

@@ -151,3 +151,25 @@ def test_fit_recovers_hidden_parameters_on_arm_coarse(coarse_fit):
 def test_fit_standard_errors_cover_the_truth(coarse_fit):
     for k in TRUTH:
         assert abs(coarse_fit.values[k] - TRUTH[k]) <= 3 * coarse_fit.std[k], (k, coarse_fit.values[k])
+
+
+def test_identified_toml_chain_to_a_certified_controller(tmp_path, arm_model, arm_gravity, capsys):
+    """identify --out identified.toml -> linearize -> reduce -> synthesize: the controller is built on the identified
+    linearization (its certificate uses the identified alpha, E)."""
+    from softjax import control
+
+    out = idn.write_identified_toml(TOML, {"alpha": 0.8, "beta": 0.005, "young_modulus": 5.0e5}, tmp_path / "id.toml")
+    lin = sj.linearize(arm_model, arm_gravity.u)
+    _, V = sj.lowest_modes(lin.K, lin.M, k=5)
+    rom_path = sj.reduce_linearization(lin, V, 10).save(tmp_path / "rom.npz")
+    assert cli_main(["synthesize", str(out), "--rom", str(rom_path), "--out", str(tmp_path / "c.npz"), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    ctrl = control.load_controller(tmp_path / "c.npz")
+    assert ctrl.rom.alpha == pytest.approx(0.8) and ctrl.rom.beta == pytest.approx(0.005)
+    assert info["certified_rate"] > 0 and info["certificate_margin"] > 0
+    # the controller's ROM is the identified robot's model projected on the given basis (not the nominal ROM)
+    rid = sj.load_robot(out)
+    mid = sj.FEModel.from_robot(rid)
+    lin_id = sj.linearize(mid, sj.solve_equilibrium(mid).u)
+    np.testing.assert_allclose(ctrl.rom.A, sj.reduce_linearization(lin_id, V, 10).A, rtol=1e-6, atol=1e-8)
+    assert not np.allclose(ctrl.rom.A, sj.reduce_linearization(lin, V, 10).A, rtol=1e-3)
