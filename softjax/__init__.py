@@ -35,7 +35,7 @@ from .schedule import PressureSchedule, ScheduleError  # noqa: E402
 from .rollout import FactorRegistry, LinearRollout, NonlinearRollout, RolloutParams  # noqa: E402
 from .dynamics import INTEGRATORS, LinearSimulator, NonlinearSimulator, Trajectory, integrator_amplification  # noqa: E402
 from .pod import POD, pod, pod_from_file, streaming_svd  # noqa: E402
-from .rom import DiscreteROM, ReducedModel, load_rom, reduce_linearization, reduction_error  # noqa: E402
+from .rom import DiscreteROM, ReducedModel, load_rom, output_compliance_basis, reduce_linearization, reduction_error  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -49,5 +49,5 @@ __all__ = [
     "PressureSchedule", "ScheduleError", "INTEGRATORS", "LinearSimulator", "NonlinearSimulator", "Trajectory",
     "integrator_amplification", "FactorRegistry", "LinearRollout", "NonlinearRollout", "RolloutParams",
     "POD", "pod", "pod_from_file", "streaming_svd", "DiscreteROM", "ReducedModel", "load_rom",
-    "reduce_linearization", "reduction_error",
+    "reduce_linearization", "reduction_error", "output_compliance_basis",
 ]

@@ -171,3 +171,26 @@ def test_rom_files_statespace_and_cli(coarse_pod, tmp_path, capsys):
     code = cli_main(["reduce", str(path), str(MESHES / "arm_coarse.toml"), "--rank", "9", "--out", str(out)])
     assert code == 2
     assert "even" in capsys.readouterr().err
+
+
+def test_output_compliance_basis_meets_the_r10_goal_on_arm_coarse(coarse_pod, arm_model):
+    """Modes 1-2 + tip compliance K^-1 C_tip^T (5 vectors, r = 10): static tip response exact for any pressures, and
+    the held-out tip error <= 5 % of the tip excursion (issue 4 goal; displacement POD at r = 10: > 50 %)."""
+    _, lin, p = coarse_pod
+    T = sj.output_compliance_basis(lin)
+    assert T.shape == (lin.n, 5)
+    rom = reduce_linearization(lin, T, 10)
+    u = np.random.default_rng(0).uniform(0, 30e3, lin.H.shape[0])
+    d_full = LinearSimulator(lin, 0.01).equilibrium(lin.z0 + u)
+    tip_full = (lin.C[:, lin.n:] @ d_full)[-3:]
+    tip_rom = (rom.C @ rom.equilibrium(u))[-3:]
+    np.testing.assert_allclose(tip_rom, tip_full, rtol=1e-8, atol=1e-12)
+    rows = reduction_error(lin, {"out10": rom, "pod10": reduce_linearization(lin, p.basis, 10)},
+                           _held_out(arm_model.cavity_names), duration=1.5, dt=0.01)
+    for row in rows:
+        if row["rom"] == "out10":
+            assert row["tip_error_over_excursion"] <= 0.05, row
+        else:
+            assert row["tip_error_over_excursion"] > 0.2  # the POD basis at the same r, for comparison
+    with pytest.raises(sj.SoftjaxError, match="no marker"):
+        sj.output_compliance_basis(lin, markers=("nose",))
