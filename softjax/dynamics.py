@@ -111,9 +111,13 @@ def _progress(total, enabled, desc):
     if not enabled:
         return None
     try:
+        import sys
+
         from tqdm.auto import tqdm
 
-        return tqdm(total=total, desc=desc, unit="step", leave=False)
+        # redraw at most every 5 s when stderr is not a terminal (CI logs), else at tqdm's default rate
+        return tqdm(total=total, desc=desc, unit="step", leave=False,
+                    mininterval=0.1 if sys.stderr.isatty() else 5.0)
     except ImportError:  # pragma: no cover
         return None
 
