@@ -182,13 +182,10 @@ class ReducedCertificate:
         return float(np.linalg.eigvalsh(self.S_scaled_inv + X)[0])
 
 
-def reduced_certificate(lin, test_basis, e: float, rate: float, *, solver: str = "auto") -> ReducedCertificate:
-    """Data S = U^T (-Q0 - 2 g P_e)^-1 U of the exact (m + r)-size certificate LMI (module docstring)."""
-    t0 = time.perf_counter()
+def _certificate_gram(lin, e: float, rate: float, U, solver: str = "auto"):
+    """S = U^T (-Q0 - 2 g P_e)^-1 U (symmetrized), one sparse Cholesky; shared by both certificate forms."""
     P, Q0 = energy_matrices(lin, e)
     R = (-Q0 - 2 * rate * P).tocsc()
-    G, Phi = _U(lin, test_basis, e)
-    U = np.hstack([G, Phi])
     try:
         f = SparseSolver(solver).factorize(R, positive_definite=True)
     except Exception:
@@ -196,9 +193,17 @@ def reduced_certificate(lin, test_basis, e: float, rate: float, *, solver: str =
                             "requested certified decay rate is not below the open-loop bound") from None
     S = U.T @ f.solve(U)
     S = 0.5 * (S + S.T)
-    s = np.sqrt(np.clip(np.diag(S), 1e-300, None))
     if np.any(np.diag(S) <= 0):
         raise ControlError("certificate: an input or reduced coordinate has no effect (zero column in [P_e B, Phi])")
+    return S, P
+
+
+def reduced_certificate(lin, test_basis, e: float, rate: float, *, solver: str = "auto") -> ReducedCertificate:
+    """Data S = U^T (-Q0 - 2 g P_e)^-1 U of the exact (m + r)-size certificate LMI (module docstring)."""
+    t0 = time.perf_counter()
+    G, Phi = _U(lin, test_basis, e)
+    S, _ = _certificate_gram(lin, e, rate, np.hstack([G, Phi]), solver)
+    s = np.sqrt(np.diag(S))
     St = S / np.outer(s, s)
     w, V = np.linalg.eigh(St)
     if w[0] <= 1e-12 * w[-1]:
@@ -488,7 +493,7 @@ class Controller:
 
 def load_controller(path) -> Controller:
     """Read a controller written by :meth:`Controller.save` (``softjax synthesize``)."""
-    from .rom import ReducedModel, load_rom
+    from .rom import load_rom
 
     path = Path(path)
     if not path.exists():
@@ -594,6 +599,17 @@ def _a_inverse(lin, solver="auto"):
     return ainv
 
 
+def _plant_static(lin, solver="auto"):
+    """(A^-1 as a function, B dense (2n x m), A^-1 B) for A, B of eq. 9: one K and one M factorization."""
+    n = lin.n
+    Ht = lin.H.T.toarray() if sp.issparse(lin.H) else np.asarray(lin.H).T
+    ainv = _a_inverse(lin, solver)
+    Mf = SparseSolver(solver).factorize(lin.M.tocsc())
+    B = np.vstack([Mf.solve(Ht), np.zeros((n, Ht.shape[1]))])
+    AiB = np.column_stack([ainv(B[:, j]) for j in range(B.shape[1])])
+    return ainv, B, AiB
+
+
 def closed_loop_rightmost(lin, rom, L, *, k: int = 20, solver: str = "auto") -> np.ndarray:
     """Eigenvalues of the full-order state-feedback loop A - B L Phi^T closest to 0 (= the rightmost for
     Rayleigh-damped structures): shift-invert Arnoldi with the Woodbury identity (only K is factorized).
@@ -601,17 +617,13 @@ def closed_loop_rightmost(lin, rom, L, *, k: int = 20, solver: str = "auto") -> 
     n = lin.n
     Phi_W = rom.test_basis
     kk = Phi_W.shape[1]
-    Ht = lin.H.T.toarray() if sp.issparse(lin.H) else np.asarray(lin.H).T
     if 2 * n <= 1200:
         A, B, _ = lin.dense_state_space()
         Phi = np.zeros((2 * n, 2 * kk))
         Phi[:n, :kk] = Phi_W
         Phi[n:, kk:] = Phi_W
         return np.linalg.eigvals(A - B @ L @ Phi.T)
-    ainv = _a_inverse(lin, solver)
-    Mf = SparseSolver(solver).factorize(lin.M.tocsc())
-    B = np.vstack([Mf.solve(Ht), np.zeros((n, Ht.shape[1]))])
-    AiB = np.column_stack([ainv(B[:, j]) for j in range(B.shape[1])])
+    ainv, B, AiB = _plant_static(lin, solver)
 
     def phit(x):
         return np.concatenate([Phi_W.T @ x[:n], Phi_W.T @ x[n:]])
@@ -635,7 +647,6 @@ def sampled_closed_loop_eigenvalues(lin, ctrl: Controller, *, k: int = 20, solve
     z = 1, i.e. the slow ones: shift-invert Arnoldi on (J - I)^-1 using (Phi - I)^-1 = (hA)^-1 - I/2 and
     (Phi - I)^-1 Gamma = A^-1 B (only K is factorized). Dense for 2n <= 1200 (all eigenvalues)."""
     n, h = lin.n, ctrl.h
-    r = ctrl.r
     N = -np.hstack([ctrl.L, ctrl.Bv_pinv if ctrl.disturbance_compensation else np.zeros_like(ctrl.Bv_pinv)])
     C = lin.C.toarray() if 2 * n <= 1200 else lin.C.tocsr()
     O = ctrl.Aa + ctrl.Ba @ N - ctrl.F @ ctrl.Ca
@@ -647,11 +658,7 @@ def sampled_closed_loop_eigenvalues(lin, ctrl: Controller, *, k: int = 20, solve
         Gam = sla.lu_solve(lu, h * B)
         J = np.block([[Phi, Gam @ N], [ctrl.F @ Cd, O]])
         return np.linalg.eigvals(J)
-    Ht = lin.H.T.toarray() if sp.issparse(lin.H) else np.asarray(lin.H).T
-    ainv = _a_inverse(lin, solver)
-    Mf = SparseSolver(solver).factorize(lin.M.tocsc())
-    B = np.vstack([Mf.solve(Ht), np.zeros((n, Ht.shape[1]))])
-    AiB = np.column_stack([ainv(B[:, j]) for j in range(B.shape[1])])
+    ainv, B, AiB = _plant_static(lin, solver)
     CAiB = np.asarray(C @ AiB)
     na = O.shape[0]
     Sm = O - np.eye(na) - ctrl.F @ CAiB @ N
@@ -701,24 +708,11 @@ def extended_certificate(lin, rom, e: float, rate: float, *, solver: str = "auto
     If U' is rank deficient (Wt = R^-1/2 U' = Y Sig V^T, thin SVD with Sig > 0), the same argument on range(Wt)
     gives Sig^-2 + V^T X' V >= 0, with V, Sig^2 the eigenpairs of S' = Wt^T Wt: that is the form used."""
     t0 = time.perf_counter()
-    n = lin.n
     T, W = rom.basis, rom.test_basis
-    P, Q0 = energy_matrices(lin, e)
-    R = (-Q0 - 2 * rate * P).tocsc()
     G, Phi = _U(lin, W, e)
     Xi = np.vstack([lin.D @ T, lin.K @ T])
-    U = np.hstack([G, Phi, Xi])
-    try:
-        f = SparseSolver(solver).factorize(R, positive_definite=True)
-    except Exception:
-        raise InfeasibleLMI(f"certificate: -Q0 - 2 g P_e is not positive definite for g = {rate:g} 1/s: the "
-                            "requested certified decay rate is not below the open-loop bound") from None
-    S = U.T @ f.solve(U)
-    S = 0.5 * (S + S.T)
-    d = np.diag(S)
-    if np.any(d <= 0):
-        raise ControlError("certificate: an input or reduced coordinate has no effect (zero column in [P_e B, Phi])")
-    s = np.sqrt(d)
+    S, P = _certificate_gram(lin, e, rate, np.hstack([G, Phi, Xi]), solver)
+    s = np.sqrt(np.diag(S))
     St = S / np.outer(s, s)
     w, V = np.linalg.eigh(0.5 * (St + St.T))
     keep = w > 1e-12 * w[-1]  # U' may be rank deficient (e.g. Xi lies in range(Phi) for a modal basis)

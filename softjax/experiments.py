@@ -277,11 +277,7 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         xi0 = ctrl.steady_state(np.zeros(m), y_rest)
         after = period
 
-    kw = dict(initial="equilibrium")
-    if plant == "linear":
-        kw = {"d0": init["d0"]}
-    else:
-        kw = {"u0": init["u0"]}
+    kw = {"d0": init["d0"]} if plant == "linear" else {"u0": init["u0"]}  # start at the plant's own equilibrium
     # open loop
     tr_o = sim.run(sched, duration, progress=progress, **kw)
     # closed loop

@@ -223,9 +223,7 @@ def _plot_singular_values(sv, k, path):
 
 # ----------------------------------------------------------------------------------------------- pipeline
 def _settings(mesh):
-    if mesh == "coarse":
-        return dict(pose_duration=8.0, circle_period=4.0, circle_periods=2, snapshot_dt=0.01, snapshot_stride=2,
-                    id_duration=3.0, id_dt=0.02, id_max_iter=20, vtu_stride=25)
+    """Experiment settings (the same for both meshes; part of every stage's cache key)."""
     return dict(pose_duration=8.0, circle_period=4.0, circle_periods=2, snapshot_dt=0.01, snapshot_stride=2,
                 id_duration=3.0, id_dt=0.02, id_max_iter=20, vtu_stride=25)
 
@@ -254,7 +252,6 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
     S = _settings(mesh)
     model = FEModel.from_robot(robot)
     mat = Material(robot.young_modulus, robot.poisson_ratio, robot.density)
-    g = np.asarray(robot.gravity)
     zmax = robot.max_pressures
     print(f"arm_{mesh}: {model.mesh.n_nodes} nodes, {model.mesh.n_tets} tets, {model.n} free DOFs, {model.m} "
           f"cavities, mass {model.total_mass(robot.density) * 1e3:.1f} g", flush=True)
