@@ -5,7 +5,8 @@
 POD: snapshots of the linear full-order model (12 single-cavity steps + N random piecewise-constant schedules,
 1 s at dt = 10 ms, acceleration) on the mesh, then ``pod_from_file`` in a subprocess (peak RSS of that process),
 on half and on all of the columns (time should scale linearly). ROM (r = 10, the paper's size): one trajectory of
-10^5 steps (jitted lax.scan vs the numpy loop baseline) and a vmapped batch of 10^3 trajectories x 10^4 steps.
+10^5 steps (jitted lax.scan vs the numpy loop baseline) and a batch of 10^3 trajectories x 10^4 steps: vmap of the
+single-trajectory scan (baseline) vs ``DiscreteROM.jax_batch_simulator`` (batch-major / time-major, f64 / f32).
 """
 
 from __future__ import annotations
@@ -116,9 +117,28 @@ def main():
         jax.block_until_ready(fb(Ub, x0))
         ts.append(time.perf_counter() - t)
     t_b = sorted(ts)[1]
+    Yv = np.asarray(fb(Ub, x0))
+    # the batch simulator ((r, B) state, folded next-input term): batch-major and time-major layouts, f64 and f32
+    batch = {}
+    Ut = jnp.transpose(Ub, (1, 2, 0))
+    for label, kw, arg in (("batch-major f64", {}, Ub), ("time-major f64", {"time_major": True}, Ut),
+                           ("time-major f32", {"time_major": True, "dtype": jnp.float32}, Ut.astype(jnp.float32))):
+        g = rom.jax_batch_simulator(**kw)
+        Yb = jax.block_until_ready(g(arg, x0))
+        ts = []
+        for _ in range(3):
+            t = time.perf_counter()
+            jax.block_until_ready(g(arg, x0))
+            ts.append(time.perf_counter() - t)
+        Yb = np.asarray(Yb, dtype=np.float64)
+        if kw.get("time_major"):
+            Yb = np.transpose(Yb, (2, 0, 1))
+        exc = float(np.abs(Yv - Yv[:, :1]).max())
+        batch[label] = {"trajectory_steps_per_s": Bt * Tb / sorted(ts)[1],
+                        "max_diff_vs_vmap_m": float(np.abs(Yb - Yv).max()), "excursion_m": exc}
     res["rom"] = {"r": 10, "steps": T, "numpy_loop_steps_per_s": T / t_np, "jax_scan_steps_per_s": T / t_jax,
                   "max_diff_m": diff, "batch": Bt, "batch_steps": Tb,
-                  "batch_trajectory_steps_per_s": Bt * Tb / t_b}
+                  "batch_trajectory_steps_per_s": Bt * Tb / t_b, "batch_simulator": batch}
     print(json.dumps(res, indent=1))
     print()
     for q in res["pod"]:
@@ -127,7 +147,11 @@ def main():
     r = res["rom"]
     print(f"ROM r=10, one trajectory: jax scan {r['jax_scan_steps_per_s']:.3g} steps/s vs numpy loop "
           f"{r['numpy_loop_steps_per_s']:.3g} steps/s ({r['jax_scan_steps_per_s'] / r['numpy_loop_steps_per_s']:.0f}x)")
-    print(f"ROM r=10, vmap batch {Bt} x {Tb}: {r['batch_trajectory_steps_per_s']:.3g} trajectory-steps/s")
+    print(f"ROM r=10, vmap batch {Bt} x {Tb}: {r['batch_trajectory_steps_per_s']:.3g} trajectory-steps/s (baseline)")
+    for label, b in r["batch_simulator"].items():
+        print(f"ROM r=10, jax_batch_simulator {label:16s}: {b['trajectory_steps_per_s']:.3g} trajectory-steps/s "
+              f"({b['trajectory_steps_per_s'] / r['batch_trajectory_steps_per_s']:.2f}x), max diff vs vmap "
+              f"{b['max_diff_vs_vmap_m']:.2g} m of an excursion {b['excursion_m']:.2g} m")
 
 
 if __name__ == "__main__":

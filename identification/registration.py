@@ -45,6 +45,18 @@ def rotation_vector(R):
     return th / (2.0 * np.sin(th)) * v
 
 
+def rotation_vector_j(R):
+    """:func:`rotation_vector` in JAX (traceable; angle < pi)."""
+    import jax.numpy as jnp
+
+    c = jnp.clip((jnp.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    th = jnp.arccos(c)
+    v = jnp.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    small = th < 1e-8
+    ths = jnp.where(small, 1.0, th)
+    return jnp.where(small, 0.5, ths / (2.0 * jnp.sin(ths))) * v
+
+
 def non_collinear(points, tol=1e-3) -> bool:
     """Whether >= 3 points span a plane (second singular value of the centred cloud > tol * first)."""
     P = np.asarray(points, float)

@@ -32,7 +32,7 @@ from .linearize import Linearization, linearize, load_linearization, marker_matr
 from .modes import lowest_modes, modal_damping_ratios  # noqa: E402
 from .io import element_stress, write_vtu  # noqa: E402
 from .schedule import PressureSchedule, ScheduleError  # noqa: E402
-from .rollout import FactorRegistry, LinearRollout, NonlinearRollout, RolloutParams  # noqa: E402
+from .rollout import FactorRegistry, LinearRollout, NonlinearRollout, ReducedRollout, RolloutParams  # noqa: E402
 from .dynamics import INTEGRATORS, LinearSimulator, NonlinearSimulator, Trajectory, integrator_amplification  # noqa: E402
 from .pod import POD, pod, pod_from_file, streaming_svd  # noqa: E402
 from .rom import DiscreteROM, ReducedModel, load_rom, output_compliance_basis, reduce_linearization, reduction_error  # noqa: E402
@@ -47,7 +47,7 @@ __all__ = [
     "solve_equilibrium", "Linearization", "linearize", "load_linearization", "marker_matrix",
     "save_linearization", "lowest_modes", "modal_damping_ratios", "element_stress", "write_vtu",
     "PressureSchedule", "ScheduleError", "INTEGRATORS", "LinearSimulator", "NonlinearSimulator", "Trajectory",
-    "integrator_amplification", "FactorRegistry", "LinearRollout", "NonlinearRollout", "RolloutParams",
+    "integrator_amplification", "FactorRegistry", "LinearRollout", "NonlinearRollout", "ReducedRollout", "RolloutParams",
     "POD", "pod", "pod_from_file", "streaming_svd", "DiscreteROM", "ReducedModel", "load_rom",
     "reduce_linearization", "reduction_error", "output_compliance_basis",
 ]

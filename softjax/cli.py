@@ -396,7 +396,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--initial", action="append", metavar="NAME=VALUE",
                    help="starting value (default: the robot TOML's), e.g. alpha=1.5; repeatable")
     s.add_argument("--dt", type=float, default=0.01, help="simulation step of the fit, s")
-    s.add_argument("--model", default="linear", choices=["linear", "nonlinear"])
+    s.add_argument("--model", default="reduced", choices=["reduced", "linear", "nonlinear"],
+                   help="reduced: linearized model on lowest modes + static shapes, exact discretization (default); "
+                        "linear: full-order linearized model; nonlinear: full-order eq. 1")
+    s.add_argument("--n-modes", type=int, default=16, help="modes in the reduced basis (with --model reduced)")
     s.add_argument("--time-offset", default="auto", help="'auto' or seconds (pressure clock - marker clock)")
     s.add_argument("--fit-time-offset", action="store_true", default=None,
                    help="refine the offset in the fit (default with --time-offset auto)")
@@ -620,7 +623,8 @@ def cmd_identify(args):
             initial[k] = float(v)
         except ValueError:
             raise SoftjaxError(f"--initial {item}: not a number") from None
-    res = idn.fit_parameters(model, recs, fit=args.fit, initial=initial, dt=args.dt, simulator=args.model, time_offset=offset,
+    res = idn.fit_parameters(model, recs, fit=args.fit, initial=initial, dt=args.dt, simulator=args.model,
+                             n_modes=args.n_modes, time_offset=offset,
                              fit_time_offset=args.fit_time_offset, optimizer=args.optimizer, max_iter=args.max_iter,
                              checkpoint=args.checkpoint, progress=not args.quiet and not args.json)
     if args.out:

@@ -30,7 +30,7 @@ from .errors import SoftjaxError
 from .fem import FEModel, Material
 from .linalg import SparseSolver
 
-__all__ = ["RolloutParams", "LinearRollout", "NonlinearRollout", "FactorRegistry"]
+__all__ = ["RolloutParams", "LinearRollout", "NonlinearRollout", "ReducedRollout", "FactorRegistry"]
 
 
 class RolloutParams(NamedTuple):
@@ -398,3 +398,111 @@ class NonlinearRollout:
 
         return _checkpointed_scan(step, (u_init, jnp.zeros(n), jnp.zeros(n)), Z[1:], self.checkpoint,
                                   model.marker_positions(u_init))
+
+
+class ReducedRollout:
+    """Linearized model (eq. 9) around q0(E), Galerkin-projected onto a fixed M-orthonormal basis V (eqs. 10-12),
+    discretized *exactly* (zero-order hold, matrix exponential): a differentiable rollout without time-step error.
+
+    With d = V xi:  xi'' + (alpha I + beta K_r) xi' + K_r xi = H_r z,  K_r = V^T K(q0(E)) V,  H_r = V^T H(q0(E))^T,
+    V^T M V = I. E acts through q0(E) (implicit-function VJP), K and H exactly as in :class:`LinearRollout`; only
+    the subspace is frozen. The default basis (:meth:`basis_at`) holds the ``n_modes`` lowest modes and the static
+    actuation shapes K^-1 H^T, so the static response to every cavity is exact at the basis' parameters and the
+    dynamic truncation error is that of the modes left out (heavily damped by beta). Rebuild the basis at new
+    parameters when they move far (the fit does this in rounds).
+
+    ``rollout(params, Z)``: Z (T+1, m) in Pa, Z[k] held on [t_k, t_k+1); start at the static response to Z[0].
+    Returns markers (T+1, k, 3) in m, or with ``rates=True`` (markers, marker velocities) for Hermite interpolation.
+    """
+
+    def __init__(self, model: FEModel, dt: float, basis=None, *, reference: RolloutParams | None = None,
+                 n_modes: int = 16, gravity=None, z0=None, solver: str = "auto"):
+        self.lin = LinearRollout(model, dt, gravity=gravity, z0=z0, solver=solver)
+        self.model, self.dt, self.n_modes, self.solver = model, float(dt), int(n_modes), solver
+        from .linearize import marker_matrix
+
+        self._Phi = marker_matrix(model).toarray()
+        if basis is None:
+            basis = self.basis_at(reference if reference is not None else self.lin.default_params())
+        self.set_basis(basis)
+
+    def default_params(self) -> RolloutParams:
+        return self.lin.default_params()
+
+    def basis_at(self, params: RolloutParams) -> np.ndarray:
+        """M-orthonormal [lowest ``n_modes`` modes, K^-1 H^T] of the linearization at ``params`` (n, r)."""
+        from .linalg import SparseSolver
+        from .modes import lowest_modes
+
+        p = RolloutParams(*(float(v) for v in params))
+        u, K, M, H = (np.asarray(a) for a in self.lin.linearization(p))
+        Km, Mm = self.model.pattern.matrix(K), self.model.pattern.matrix(M)
+        _, modes = lowest_modes(Km, Mm, self.n_modes, solver=self.solver)
+        static = SparseSolver(self.solver).factorize(self.model.pattern.symmetric_csc(K)).solve(
+            np.ascontiguousarray(H.T))
+        W = np.hstack([modes, np.asarray(static).reshape(self.model.n, -1)])
+        G = W.T @ (Mm @ W)  # M-orthonormalize by the eigendecomposition of the Gram matrix (drops dependent shapes)
+        s = np.sqrt(np.diag(G))
+        w, Q = np.linalg.eigh(G / np.outer(s, s))
+        keep = w > 1e-10 * w.max()
+        return (W / s) @ (Q[:, keep] / np.sqrt(w[keep]))
+
+    def set_basis(self, V) -> None:
+        """Freeze the basis ``V`` (n, r); calls without ``basis=`` use it."""
+        self.V = self._check_basis(V)
+
+    def _check_basis(self, V):
+        V = jnp.asarray(V, dtype=jnp.float64)
+        if V.ndim != 2 or V.shape[0] != self.model.n:
+            raise SoftjaxError(f"basis must have shape ({self.model.n}, r), got {V.shape}")
+        return V
+
+    @property
+    def r(self) -> int:
+        return int(self.V.shape[1])
+
+    def reduced_matrices(self, params: RolloutParams, basis=None):
+        """(u_eq, K_r, M_r, H_r (r, m)) at q0(E), differentiable."""
+        V = self.V if basis is None else self._check_basis(basis)
+        u_eq, K, M, H = self.lin.linearization(params)
+        spmv = self.lin.spmv
+        KV = jax.lax.map(lambda v: spmv(K, v), V.T)  # (r, n), one column at a time (memory n + nnz)
+        MV = jax.lax.map(lambda v: spmv(M, v), V.T)
+        Kr = KV @ V
+        Mr = MV @ V
+        return u_eq, 0.5 * (Kr + Kr.T), 0.5 * (Mr + Mr.T), (H @ V).T
+
+    def discretization(self, params: RolloutParams, basis=None):
+        """(u_eq, Phi_d (2r, 2r), Gamma_d (2r, m), K_r, H_r) of x = (xi, xi') over one step (ZOH, exact)."""
+        p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
+        u_eq, Kr, Mr, Hr = self.reduced_matrices(p, basis)
+        r, m = Kr.shape[0], Hr.shape[1]
+        Minv = jnp.linalg.inv(Mr)  # = I up to round-off for the M-orthonormal basis (kept for a general V)
+        A = jnp.block([[jnp.zeros((r, r)), jnp.eye(r)], [-Minv @ Kr, -Minv @ (p.alpha * Mr + p.beta * Kr)]])
+        B = jnp.concatenate([jnp.zeros((r, m)), Minv @ Hr], axis=0)
+        aug = jnp.zeros((2 * r + m, 2 * r + m)).at[: 2 * r, : 2 * r].set(A).at[: 2 * r, 2 * r :].set(B)
+        E = jax.scipy.linalg.expm(aug * self.dt, max_squarings=64)  # stiff, beta-damped shapes: norm up to ~1e6
+        return u_eq, E[: 2 * r, : 2 * r], E[: 2 * r, 2 * r :], Kr, Hr
+
+    def __call__(self, params: RolloutParams, Z, *, rates: bool = False, basis=None):
+        Z = jnp.asarray(Z, dtype=jnp.float64)
+        if Z.ndim != 2 or Z.shape[1] != self.model.m:
+            raise SoftjaxError(f"Z must have shape (steps + 1, {self.model.m}), got {Z.shape}")
+        V = self.V if basis is None else self._check_basis(basis)
+        u_eq, Ph, Ga, Kr, Hr = self.discretization(params, V)
+        U = Z - self.lin.z0[None, :]
+        r = V.shape[1]
+        x0 = jnp.concatenate([jnp.linalg.solve(Kr, Hr @ U[0]), jnp.zeros(r)])
+
+        def step(x, uk):
+            x1 = Ph @ x + Ga @ uk
+            return x1, x1
+
+        _, xs = jax.lax.scan(step, x0, U[:-1])
+        xs = jnp.concatenate([x0[None], xs], axis=0)
+        k = len(self.model.marker_names)
+        PhiV = jnp.asarray(self._Phi) @ V  # marker displacement per reduced coordinate (p, r)
+        Y = self.model.marker_positions(u_eq)[None] + (xs[:, :r] @ PhiV.T).reshape(-1, k, 3)
+        if rates:
+            return Y, (xs[:, r:] @ PhiV.T).reshape(-1, k, 3)
+        return Y

@@ -85,6 +85,36 @@ class DiscreteROM:
 
         return jax.jit(run)
 
+    def jax_batch_simulator(self, *, time_major: bool = False, dtype=None):
+        """Jitted ``f(U, x0) -> Y`` for a batch of schedules, faster than ``vmap(jax_simulator())``.
+
+        U (B, T+1, m) -> Y (B, T+1, p), or with ``time_major`` U (T+1, m, B) -> Y (T+1, p, B) (no transposes: the
+        fastest layout). The state is carried as (r, B), so each step is two small GEMMs along the batch, and the
+        next-input term is folded in: w_k = x_k - B1 u_k gives w_{k+1} = Ad w_k + (Ad B1 + B0) u_k,
+        y_k = C w_k + C B1 u_k + y0 (one pass over the inputs, no (T, B, r) intermediate). ``dtype``
+        (e.g. ``jnp.float32``) runs in that precision (outputs cast back to float64 by the caller if needed).
+        x0 (r,) is shared by the batch. Shard U over the batch axis to use several devices."""
+        import jax
+        import jax.numpy as jnp
+
+        dt = jnp.float64 if dtype is None else dtype
+        Ad, B0, B1, C, y0 = (jnp.asarray(a, dt) for a in (self.Ad, self.B0, self.B1, self.C, self.y0))
+        G, Dd = Ad @ B1 + B0, C @ B1
+
+        def run_tm(Ut, x0):
+            Ut = Ut.astype(dt)
+            W0 = jnp.asarray(x0, dt)[:, None] - B1 @ Ut[0]
+
+            def step(W, u):
+                return Ad @ W + G @ u, C @ W + Dd @ u + y0[:, None]
+
+            _, Y = jax.lax.scan(step, W0, Ut)
+            return Y
+
+        if time_major:
+            return jax.jit(run_tm)
+        return jax.jit(lambda U, x0: jnp.transpose(run_tm(jnp.transpose(U, (1, 2, 0)), x0), (2, 0, 1)))
+
 
 @dataclasses.dataclass(eq=False)
 class ReducedModel:

@@ -115,42 +115,77 @@ def _schedules(names):
 TRUTH = {"alpha": 0.6, "beta": 0.006, "young_modulus": 4.5e5}
 
 
-@pytest.fixture(scope="module")
-def coarse_fit(arm_model):
-    """Synthetic 5 s, 120 Hz recording (0.2 mm noise, 2 % gaps, rotated and shifted frame, 0.05 s clock offset,
-    2 ms simulation) fitted at dt = 20 ms from values off by 2.5x / 2x (~6 min on 2 cores)."""
+def _recording(arm_model):
     names = arm_model.cavity_names
-    rec, log = idn.synthesize_recording(arm_model, _schedules(names), 5.0, frame_offset=(2, -1, 3, 5, -3, 10),
-                                        time_offset=0.05, parameters=TRUTH, dt=2e-3)
-    return idn.fit_parameters(arm_model, [idn.Recording(rec, log, "multi-step")],
-                              initial={"alpha": 1.5, "beta": 0.015, "young_modulus": 9e5}, dt=0.02,
-                              progress=False, max_iter=60)
+    return idn.synthesize_recording(arm_model, _schedules(names), 5.0, frame_offset=(2, -1, 3, 5, -3, 10),
+                                    time_offset=0.05, parameters=TRUTH, dt=2e-3)
 
 
-@pytest.mark.slow
+START = {"alpha": 1.5, "beta": 0.015, "young_modulus": 9e5}
+
+
+@pytest.fixture(scope="module")
+def recording(arm_model):
+    """Synthetic 5 s, 120 Hz recording: 0.2 mm noise, 2 % gaps, rotated and shifted frame, 0.05 s clock offset,
+    pressure log at 50 Hz, simulated by the full-order trapezoidal model at 2 ms."""
+    return _recording(arm_model)
+
+
+@pytest.fixture(scope="module")
+def coarse_fit(arm_model, recording):
+    """Fit at the default dt = 10 ms (reduced linear model) from values off by 2.5x / 2x (~45 s on 2 cores)."""
+    rec, log = recording
+    return idn.fit_parameters(arm_model, [idn.Recording(rec, log, "multi-step")], initial=START, progress=False,
+                              max_iter=80)
+
+
 def test_fit_recovers_hidden_parameters_on_arm_coarse(coarse_fit):
     res = coarse_fit
-    assert res.converged
-    assert abs(res.values["young_modulus"] / 4.5e5 - 1) < 0.02
+    assert res.converged and res.simulator == "reduced"
+    assert abs(res.values["young_modulus"] / TRUTH["young_modulus"] - 1) < 0.02
     f1 = res.frequency_mode1_hz
-    zeta_true = float(sj.modal_damping_ratios([f1], 0.6, 0.006)[0])
+    zeta_true = float(sj.modal_damping_ratios([f1], TRUTH["alpha"], TRUTH["beta"])[0])
     assert abs(res.damping_ratio_mode1 / zeta_true - 1) < 0.05
     assert res.not_identifiable == ["alpha,beta"]  # a single multi-step recording: alpha and beta trade off
-    assert abs(res.time_offsets[0] - 0.05) < 1.5 / 120  # within about a marker frame
-    # the markers lie on one line parallel to the arm's axis at 22.5 mm from it: the rotation about z and the
-    # translation across it are only weakly determined (1 deg about z moves a marker by 0.4 mm)
-    np.testing.assert_allclose(res.transforms[0]["rotation_deg"][:2], [2, -1], atol=0.2)
-    np.testing.assert_allclose(res.transforms[0]["rotation_deg"][2], 3, atol=1.5)
-    np.testing.assert_allclose(res.transforms[0]["translation_m"], [5e-3, -3e-3, 10e-3], atol=1e-3)
-    assert res.rmse_m < 0.4e-3  # the noise: sqrt(3) * 0.2 mm = 0.35 mm per marker
+    assert abs(res.time_offsets[0] - 0.05) < 0.2 / 120  # within a fifth of a marker frame
+    np.testing.assert_allclose(res.transforms[0]["rotation_deg"], [2, -1, 3], atol=0.25)
+    np.testing.assert_allclose(res.transforms[0]["translation_m"], [5e-3, -3e-3, 10e-3], atol=0.2e-3)
+    assert res.rmse_m < 0.36e-3  # the noise: sqrt(3) * 0.2 mm = 0.346 mm per marker
+    # the reduced model's truncation (twice the modes) is far below the marker noise
+    assert res.reduction_check_m < 0.02e-3
+    assert len(res.rounds) >= 2  # the basis was rebuilt at the estimate at least once
+
+
+def test_fit_standard_errors_cover_the_truth(coarse_fit):
+    """Honest standard errors: |error| <= 3 sigma for every fitted parameter (the reduced model has no time-step
+    bias; before, at dt = 20 ms with the trapezoidal full-order model, E was off by 6 sigma)."""
+    for k in TRUTH:
+        assert abs(coarse_fit.values[k] - TRUTH[k]) <= 3 * coarse_fit.std[k], (k, coarse_fit.values[k])
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 6 open: at dt = 20 ms the fitted E is biased by +1.3 % (6 sigma of "
-                   "the Gauss-Newton error, which only accounts for the noise, not the time discretization)")
-def test_fit_standard_errors_cover_the_truth(coarse_fit):
+def test_fitted_damping_does_not_depend_on_the_fit_time_step(arm_model, recording, coarse_fit):
+    rec, log = recording
+    fine = idn.fit_parameters(arm_model, [idn.Recording(rec, log, "multi-step")], initial=START, dt=0.0025,
+                              progress=False, max_iter=80)
+    assert fine.converged
+    assert abs(fine.damping_ratio_mode1 / coarse_fit.damping_ratio_mode1 - 1) < 0.03
+    assert abs(fine.values["young_modulus"] / coarse_fit.values["young_modulus"] - 1) < 0.005
+
+
+@pytest.mark.slow
+def test_killed_fit_resumes_from_its_checkpoint(arm_model, recording, tmp_path):
+    rec, log = recording
+    kw = dict(initial=START, time_offset=0.05, progress=False)
+    recs = [idn.Recording(rec, log, "multi-step")]
+    full = idn.fit_parameters(arm_model, recs, max_iter=80, **kw)
+    ck = tmp_path / "fit.ckpt"
+    part = idn.fit_parameters(arm_model, recs, max_iter=4, checkpoint=ck, **kw)  # "killed" after 4 iterations
+    assert ck.exists() and part.iterations == 4 and not part.converged
+    resumed = idn.fit_parameters(arm_model, recs, max_iter=80, checkpoint=ck, **kw)
+    assert resumed.history[:4] == part.history[:4] and abs(resumed.iterations - full.iterations) <= 3
     for k in TRUTH:
-        assert abs(coarse_fit.values[k] - TRUTH[k]) <= 3 * coarse_fit.std[k], (k, coarse_fit.values[k])
+        assert abs(resumed.values[k] / full.values[k] - 1) < 1e-5
 
 
 def test_identified_toml_chain_to_a_certified_controller(tmp_path, arm_model, arm_gravity, capsys):

@@ -99,7 +99,7 @@ def test_nonlinear_rollout_matches_simulator_and_gradients(arm_model, arm_robot,
     for i, name in enumerate(p._fields):
         if name == "poisson_ratio":
             continue
-        h = (1e-2 if name in ("alpha", "beta") else 1e-3) * p[i]
+        h = 1e-3 * p[i]  # (1 % steps leave a 3e-3 truncation error in beta: the loss is far from quadratic there)
         up, dn = list(p), list(p)
         up[i] += h
         dn[i] -= h
@@ -109,3 +109,53 @@ def test_nonlinear_rollout_matches_simulator_and_gradients(arm_model, arm_robot,
     e[8:, 0] = 1.0
     fd = (float(loss(p, Z + 20.0 * e)) - float(loss(p, Z - 20.0 * e))) / 40.0
     assert abs(float(jnp.sum(gZ * e)) - fd) <= 1e-4 * abs(fd)
+
+
+@pytest.fixture(scope="module")
+def reduced(arm_model):
+    return sj.ReducedRollout(arm_model, 0.01, n_modes=16)
+
+
+def test_reduced_rollout_is_exact_in_statics_and_converges_to_the_full_order_model(setup, reduced, arm_model):
+    """Static shapes in the basis: the initial equilibrium equals the full-order static response; the dynamic
+    response matches a tight full-order trapezoidal run (dt = 2 ms) to the latter's own time-step error."""
+    ro, sched, Z = setup
+    p = ro.default_params()
+    V = np.asarray(reduced.V)
+    M = arm_model.pattern.matrix(np.asarray(arm_model.mass_values(p.density)))
+    np.testing.assert_allclose(V.T @ (M @ V), np.eye(V.shape[1]), atol=1e-9)
+    Zc = np.tile(Z[:1], (61, 1))  # constant pressures: the state stays at the static response
+    Yr = np.asarray(reduced(p, Zc))
+    Yf = np.asarray(ro(p, Zc))
+    assert np.abs(Yr[0] - Yf[0]).max() < 1e-9 and np.abs(Yr - Yr[0]).max() < 1e-10
+    fine = LinearRollout(arm_model, 0.002)
+    Zf = np.repeat(Z[:-1], 5, axis=0)  # the same zero-order-hold input on the fine grid
+    Zf = np.vstack([Zf, Z[-1:]])
+    Yfine = np.asarray(fine(p, Zf))[::5]
+    Yred = np.asarray(reduced(p, Z))
+    Ycoarse = np.asarray(ro(p, Z))
+    err_red = np.abs(Yred - Yfine).max()
+    err_trap = np.abs(Ycoarse - Yfine).max()
+    excursion = np.abs(Yfine - Yfine[0]).max()
+    assert err_red < 0.01 * excursion and err_red < 0.5 * err_trap, (err_red, err_trap, excursion)
+
+
+def test_reduced_rollout_gradients_match_finite_differences(setup, reduced):
+    ro, sched, Z = setup
+    p = ro.default_params()
+    target = np.asarray(reduced(p, Z)) + 1e-3
+
+    @jax.jit
+    def loss(q):
+        Y, Yd = reduced(q, Z, rates=True)
+        return jnp.sum((Y - target) ** 2) + 1e-4 * jnp.sum(Yd**2)
+
+    g = jax.grad(loss)(p)
+    for i, name in enumerate(p._fields):
+        if name == "poisson_ratio":
+            continue
+        h = 1e-3 * p[i]  # (1 % steps leave a 3e-3 truncation error in beta: the loss is far from quadratic there)
+        up, dn = list(p), list(p)
+        up[i], dn[i] = p[i] + h, p[i] - h
+        fd = (float(loss(RolloutParams(*up))) - float(loss(RolloutParams(*dn)))) / (2 * h)
+        assert abs(float(g[i]) - fd) <= 1e-3 * abs(fd), (name, float(g[i]), fd)

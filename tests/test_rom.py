@@ -194,3 +194,22 @@ def test_output_compliance_basis_meets_the_r10_goal_on_arm_coarse(coarse_pod, ar
             assert row["tip_error_over_excursion"] > 0.2  # the POD basis at the same r, for comparison
     with pytest.raises(sj.SoftjaxError, match="no marker"):
         sj.output_compliance_basis(lin, markers=("nose",))
+
+
+def test_batch_simulator_matches_the_reference_loop():
+    """DiscreteROM.jax_batch_simulator (both layouts, f64; f32 to single precision) == DiscreteROM.simulate."""
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(3)
+    r, m, p = 6, 4, 5
+    Q = np.linalg.qr(rng.normal(size=(r, r)))[0]
+    rom = sj.rom.DiscreteROM(Ad=0.97 * Q, B0=rng.normal(size=(r, m)), B1=rng.normal(size=(r, m)),
+                             C=rng.normal(size=(p, r)), y0=rng.normal(size=p), dt=0.01, method="trapezoidal")
+    U = rng.normal(size=(7, 50, m))
+    x0 = rng.normal(size=r)
+    ref = np.stack([rom.simulate(u, x0) for u in U])
+    np.testing.assert_allclose(np.asarray(rom.jax_batch_simulator()(U, x0)), ref, atol=1e-12)
+    Yt = np.asarray(rom.jax_batch_simulator(time_major=True)(np.transpose(U, (1, 2, 0)), x0))
+    np.testing.assert_allclose(np.transpose(Yt, (2, 0, 1)), ref, atol=1e-12)
+    Y32 = np.asarray(rom.jax_batch_simulator(dtype=jnp.float32)(U, x0), dtype=np.float64)
+    assert np.abs(Y32 - ref).max() < 1e-4 * np.abs(ref).max()
