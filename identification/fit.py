@@ -1,17 +1,23 @@
 """Fit Rayleigh alpha, beta and Young's modulus to marker recordings by gradient descent through the simulator.
 
 Loss: mean over all visible (frame, marker) pairs of |R y_meas + t - y_sim(t_frame + offset)|^2, in mm^2, summed
-over recordings jointly; y_sim from :class:`softjax.LinearRollout` (linearized about q0(E) under gravity; E acts
-through q0, K and H) or :class:`softjax.NonlinearRollout`, linearly interpolated at the frame times. Gaps (NaN)
-are masked out, never interpolated. Parameters in log space (theta = log(p / p_init)) with bounds, plus the
-per-recording rigid transform (rotation vector, translation) fitted jointly, and optionally the time offset.
-Optimizers: optax L-BFGS (zoom line search; default) or Adam. Gradients: the rollouts' adjoints.
+over recordings jointly. y_sim by default from :class:`softjax.ReducedRollout`: the linearized model about q0(E)
+under gravity (E acts through q0, K and H) projected on the lowest modes + static actuation shapes, discretized
+exactly (ZOH), Hermite-interpolated at the frame times with the marker velocities; the basis is rebuilt at the
+estimate between rounds. ``simulator="linear"`` / ``"nonlinear"``: the full-order rollouts (linear interpolation).
+Gaps (NaN) are masked out, never interpolated.
+
+Variable projection: for every simulation the rigid transform (R, t) of each recording is the closed-form Kabsch
+optimum, held constant under differentiation (envelope theorem), so the optimizer sees only the physical
+parameters (log space, bounds) and optionally the time offsets. Optimizer: optax L-BFGS directions
+(``scale_by_lbfgs``) in coordinates whitened by the Gauss-Newton matrix at the start, weak-Wolfe line search in
+Python on one compiled value_and_grad (default), or optax Adam.
 
 Uncertainty: Gauss-Newton / Fisher approximation at the optimum, Cov = s^2 (J^T J)^-1 with s^2 = SSR / (N - P)
 and J the residual Jacobian over *all* fitted quantities (physical columns by central differences of the
-simulation, geometric columns by forward-mode autodiff), so the transform's uncertainty is accounted for.
-Standard errors are delta-method (p * sd(log p)); the correlation matrix is reported and pairs with |rho| > 0.95
-are flagged as not separately identifiable.
+simulation, geometric columns by central differences of the residuals), so the transform's uncertainty is
+accounted for. Standard errors are delta-method (p * sd(log p)); the correlation matrix is reported and pairs with
+|rho| > 0.95 are flagged as not separately identifiable.
 """
 
 from __future__ import annotations
@@ -133,8 +139,9 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                    round_rtol: float = 1e-3) -> FitResult:
     """Fit ``fit`` (subset of alpha, beta, young_modulus) to ``recordings`` (list of :class:`Recording`).
 
-    ``initial``: starting values (default: the robot's). ``frame``: "auto" (Kabsch start, then fitted jointly),
-    "fit" (start from identity, fitted), or "fixed" (identity, the mocap frame is the model frame).
+    ``initial``: starting values (default: the robot's). ``frame``: "auto" or "fit" (the closed-form optimal rigid
+    transform per recording, translation only when the markers are collinear), or "fixed" (identity: the mocap
+    frame is the model frame).
     ``time_offset``: "auto" (grid search with the initial parameters), a number (s; pressure clock = marker clock
     + offset), per recording a list; ``fit_time_offset`` refines it in the fit (default: when "auto"). ``checkpoint``: file for the
     optimizer state; rerunning the same fit resumes from it.
@@ -254,11 +261,11 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
             tau = 0.0 if off == "auto" else float(off)
             if off == "auto":
                 _, _, tau, _, _ = estimate_frame_and_offset(m.times, m.positions, Y, dt, max_offset=max_offset)
-            method = "identity (fixed)" if frame == "fixed" else "fitted from identity"
+            method = "identity (fixed)" if frame == "fixed" else "closed-form optimum at every evaluation"
         elif frame == "auto":
             R, t, tau, _, method = estimate_frame_and_offset(m.times, m.positions, Y, dt, max_offset=max_offset,
                                                              offset=None if off == "auto" else float(off))
-            method += ", then fitted jointly"
+            method += ", then the closed-form optimum at every evaluation"
         else:
             raise SoftjaxError(f"unknown frame option {frame!r} (auto, fit, fixed)")
         geo0.append((rotation_vector(R), t, tau))

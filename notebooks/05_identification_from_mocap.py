@@ -41,7 +41,7 @@ print(markers.positions.shape, "frames x markers x 3 (m)")
 
 # %%
 res = idn.fit_parameters(model, [idn.Recording(markers, pressures, "steps")], fit=["beta", "young_modulus"],
-                         frame="fixed", time_offset=0.0, dt=0.02, max_iter=12, progress=False)
+                         frame="fixed", time_offset=0.0, max_iter=40, progress=False)
 print({k: f"{res.values[k]:.4g} ± {s:.2g}" for k, s in res.std.items()}, "RMSE %.3f mm" % (res.rmse_m * 1e3))
 assert abs(res.values["young_modulus"] / 5.2e5 - 1) < 0.03
 

@@ -400,6 +400,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="reduced: linearized model on lowest modes + static shapes, exact discretization (default); "
                         "linear: full-order linearized model; nonlinear: full-order eq. 1")
     s.add_argument("--n-modes", type=int, default=16, help="modes in the reduced basis (with --model reduced)")
+    s.add_argument("--frame", default="auto", choices=["auto", "fit", "fixed"],
+                   help="mocap frame: auto/fit = closed-form rigid transform per recording; fixed = identity")
     s.add_argument("--time-offset", default="auto", help="'auto' or seconds (pressure clock - marker clock)")
     s.add_argument("--fit-time-offset", action="store_true", default=None,
                    help="refine the offset in the fit (default with --time-offset auto)")
@@ -624,7 +626,7 @@ def cmd_identify(args):
         except ValueError:
             raise SoftjaxError(f"--initial {item}: not a number") from None
     res = idn.fit_parameters(model, recs, fit=args.fit, initial=initial, dt=args.dt, simulator=args.model,
-                             n_modes=args.n_modes, time_offset=offset,
+                             n_modes=args.n_modes, frame=args.frame, time_offset=offset,
                              fit_time_offset=args.fit_time_offset, optimizer=args.optimizer, max_iter=args.max_iter,
                              checkpoint=args.checkpoint, progress=not args.quiet and not args.json)
     if args.out:

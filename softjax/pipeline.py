@@ -225,7 +225,7 @@ def _plot_singular_values(sv, k, path):
 def _settings(mesh):
     """Experiment settings (the same for both meshes; part of every stage's cache key)."""
     return dict(pose_duration=8.0, circle_period=4.0, circle_periods=2, snapshot_dt=0.01, snapshot_stride=2,
-                id_duration=3.0, id_dt=0.02, id_max_iter=20, vtu_stride=25)
+                id_duration=3.0, id_dt=0.01, id_max_iter=60, vtu_stride=25)
 
 
 def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str = "all") -> dict:

@@ -152,6 +152,29 @@ def _make_solver(registry: FactorRegistry, n: int, rows, cols):
     return factorize, solve
 
 
+def _symmetric_spmv(rows, cols, n: int):
+    """y = A x on the fixed CSR pattern for *symmetric* A, with a VJP that uses the symmetry: x_bar = A y_bar (the
+    same sorted segment sum as the forward, instead of the transpose's unsorted scatter-add); A_bar = y_bar x^T
+    on the pattern. Reverse mode only (the nonlinear rollout's JVPs use the plain product)."""
+
+    def mv(data, x):
+        return jax.ops.segment_sum(data * x[cols], rows, num_segments=n, indices_are_sorted=True)
+
+    @jax.custom_vjp
+    def spmv(data, x):
+        return mv(data, x)
+
+    def fwd(data, x):
+        return mv(data, x), (data, x)
+
+    def bwd(res, ybar):
+        data, x = res
+        return ybar[rows] * x[cols], mv(data, ybar)
+
+    spmv.defvjp(fwd, bwd)
+    return spmv
+
+
 def _checkpointed_scan(step, carry, xs, chunk_len, first):
     """``lax.scan(step, carry, xs)`` in ``jax.checkpoint``-ed chunks of ``chunk_len`` steps (the backward pass
     keeps only chunk boundaries and recomputes inside a chunk); outputs stacked after ``first``."""
@@ -194,6 +217,7 @@ class LinearRollout:
         self._rows = jnp.asarray(np.repeat(np.arange(pat.n), np.diff(pat.indptr)))
         self._cols = jnp.asarray(pat.indices)
         self._factorize, self._solve = _make_solver(self.registry, model.n, self._rows, self._cols)
+        self.spmv_sym = _symmetric_spmv(self._rows, self._cols, model.n)
         self._u0 = equilibrium_function(model, rtol=equilibrium_rtol)
 
     def default_params(self) -> RolloutParams:
@@ -258,7 +282,7 @@ class LinearRollout:
             d, v, a = carry
             vs = v + (g0 * h) * a
             ds = d + h * v + (b0 * h * h) * a
-            rhs = H.T @ uk - self.spmv(D, vs) - self.spmv(K, ds)
+            rhs = H.T @ uk - self.spmv_sym(D, vs) - self.spmv_sym(K, ds)
             a1 = self._solve(S, tokS, rhs)
             v1 = vs + (g1 * h) * a1
             d1 = ds + (b1 * h * h) * a1
@@ -465,7 +489,7 @@ class ReducedRollout:
         """(u_eq, K_r, M_r, H_r (r, m)) at q0(E), differentiable."""
         V = self.V if basis is None else self._check_basis(basis)
         u_eq, K, M, H = self.lin.linearization(params)
-        spmv = self.lin.spmv
+        spmv = self.lin.spmv_sym
         KV = jax.lax.map(lambda v: spmv(K, v), V.T)  # (r, n), one column at a time (memory n + nnz)
         MV = jax.lax.map(lambda v: spmv(M, v), V.T)
         Kr = KV @ V
