@@ -12,7 +12,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import time
@@ -72,14 +71,14 @@ def step_rates(mesh, steps):
     return out
 
 
-def gradient_cost(mesh, steps, mode):
+def gradient_cost(mesh, steps, mode, adjoint="stored"):
     """Run in a subprocess: forward only or forward + gradient; report time and peak RSS."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     sj, robot, model = _arm(mesh)
-    ro = sj.LinearRollout(model, 1 / 120, checkpoint=25)
+    ro = sj.LinearRollout(model, 1 / 120, checkpoint=25, adjoint=adjoint)
     p = ro.default_params()
     sched = sj.PressureSchedule.from_dict([0.0, 1.0, 2.5], {"cavity_1": [30e3, 0.0, 20e3], "cavity_7": [0, 20e3, 0]},
                                           robot.actuator_names)
@@ -98,7 +97,7 @@ def gradient_cost(mesh, steps, mode):
         jax.block_until_ready(fn(p))
         ts.append(time.perf_counter() - t)
     rss1 = _vm_hwm_mb()
-    return {"mode": mode, "steps": steps, "seconds": sorted(ts)[1], "peak_rss_mb": rss1,
+    return {"mode": mode, "adjoint": adjoint, "steps": steps, "seconds": sorted(ts)[1], "peak_rss_mb": rss1,
             "rss_before_mb": rss0}
 
 
@@ -108,39 +107,49 @@ def main():
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--grad-steps", type=int, default=500)
     ap.add_argument("--grad-mesh", default=None, help="mesh for the gradient benchmark (default: --mesh)")
-    ap.add_argument("--_sub", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--only-gradient", action="store_true", help="skip the step rates")
+    ap.add_argument("--_sub", nargs=4, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a._sub:
-        print(json.dumps(gradient_cost(a._sub[0], int(a._sub[1]), a._sub[2])))
+        print(json.dumps(gradient_cost(a._sub[0], int(a._sub[1]), a._sub[2], a._sub[3])))
         return
     import jax
     import softjax as sj
 
     info = {"machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} cores", "jax": jax.__version__,
             "cholmod": sj.HAVE_CHOLMOD, "python": platform.python_version()}
-    rates = step_rates(a.mesh, a.steps)
+    rates = {} if a.only_gradient else step_rates(a.mesh, a.steps)
     gm = a.grad_mesh or a.mesh
     grads = {}
-    for mode in ("forward", "gradient"):
-        r = subprocess.run([sys.executable, __file__, "--_sub", gm, str(a.grad_steps), mode],
+    # each in its own process (peak RSS per mode); the two adjoints side by side: the stored-acceleration reverse
+    # sweep (default) and JAX autodiff of the checkpointed scan (chunks of 25 steps recomputed)
+    for mode, adj in (("forward", "stored"), ("gradient", "stored"), ("gradient", "checkpointed")):
+        r = subprocess.run([sys.executable, __file__, "--_sub", gm, str(a.grad_steps), mode, adj],
                            capture_output=True, text=True, check=True)
-        grads[mode] = json.loads(r.stdout.strip().splitlines()[-1])
+        grads[mode if mode == "forward" else f"gradient_{adj}"] = json.loads(r.stdout.strip().splitlines()[-1])
+    grads["gradient"] = grads["gradient_stored"]
     result = {"info": info, "rates": rates, "gradient": grads,
-              "gradient_over_forward": grads["gradient"]["seconds"] / grads["forward"]["seconds"]}
+              "gradient_over_forward": grads["gradient"]["seconds"] / grads["forward"]["seconds"],
+              "checkpointed_gradient_over_forward": grads["gradient_checkpointed"]["seconds"]
+              / grads["forward"]["seconds"]}
     print(json.dumps(result, indent=1))
     print()
-    print(f"arm_{a.mesh} ({rates['free_dofs']} DOFs), dt = 10 ms:")
-    for k, v in rates.items():
-        if k.endswith("_per_s"):
-            print(f"  {k:48s} {v:8.1f}")
-        elif k.endswith("_m"):
-            print(f"  {k:48s} {v:8.2e}")
-    print(f"  SOFA nonlinear (paper, i7, quoted)          1.5 fps -> "
-          f"{rates['nonlinear_trapezoidal_steps_per_s'] / 1.5:.1f}x")
-    gf, gg = grads["forward"], grads["gradient"]
-    print(f"gradient on arm_{gm}, {a.grad_steps} steps at 120 Hz: forward {gf['seconds']:.2f} s, forward+gradient "
-          f"{gg['seconds']:.2f} s ({result['gradient_over_forward']:.2f}x); peak RSS {gf['peak_rss_mb']:.0f} MB vs "
-          f"{gg['peak_rss_mb']:.0f} MB")
+    if rates:
+        print(f"arm_{a.mesh} ({rates['free_dofs']} DOFs), dt = 10 ms:")
+        for k, v in rates.items():
+            if k.endswith("_per_s"):
+                print(f"  {k:48s} {v:8.1f}")
+            elif k.endswith("_m"):
+                print(f"  {k:48s} {v:8.2e}")
+        print(f"  SOFA nonlinear (paper, i7, quoted)          1.5 fps -> "
+              f"{rates['nonlinear_trapezoidal_steps_per_s'] / 1.5:.1f}x")
+    gf = grads["forward"]
+    print(f"gradient on arm_{gm}, {a.grad_steps} steps at 120 Hz: forward {gf['seconds']:.2f} s, "
+          f"peak RSS {gf['peak_rss_mb']:.0f} MB")
+    for adj in ("stored", "checkpointed"):
+        gg = grads[f"gradient_{adj}"]
+        print(f"  forward+gradient, {adj:12s} adjoint: {gg['seconds']:.2f} s "
+              f"({gg['seconds'] / gf['seconds']:.2f}x forward), peak RSS {gg['peak_rss_mb']:.0f} MB")
 
 
 if __name__ == "__main__":

@@ -10,8 +10,13 @@ the sparse solves with the iteration matrix S = M + g1 h D + b1 h^2 K go to CHOL
     x = S^-1 b:   b_bar = S^-1 x_bar  (same factorization, S symmetric),   S_bar_ij = -b_bar_i x_j on the pattern
 
 so the adjoint reuses the forward factorization and never forms a Jacobian. Under ``jax.vmap`` the callback
-receives the whole batch and does one multi-right-hand-side solve. The backward pass stores only every
-``checkpoint``-th state and recomputes the others (``jax.checkpoint`` of chunks): memory O((T/c + c) n).
+receives the whole batch and does one multi-right-hand-side solve.
+
+Backward pass of the marker rollout (``adjoint=``): "stored" (default) — a hand-written reverse sweep
+(:func:`_linear_adjoint_core`) that keeps only the accelerations (memory T n: 144 MB for 500 steps on arm_paper)
+and rebuilds the other states exactly without solves: one solve, two SpMVs and two rank-1 pattern updates per
+step; "checkpointed" — JAX autodiff of the scan in ``jax.checkpoint``-ed chunks of ``checkpoint`` steps (memory
+O((T/c + c) n), one extra forward solve per step).
 """
 
 from __future__ import annotations
@@ -175,6 +180,77 @@ def _symmetric_spmv(rows, cols, n: int):
     return spmv
 
 
+def _linear_adjoint_core(solve, spmv, rows, cols, coeffs, h):
+    """Markers of the linear Newmark-family rollout with a hand-written adjoint (reverse sweep).
+
+    ``core(K, Mhat, rho, H, alpha, beta, S, tok, U1, d0, v0, a0, Phi) -> Y (T, p)`` with M = rho Mhat (the mass is
+    linear in the density: its cotangent is a scalar, no pattern-sized accumulator), Y_k+1 = Phi d_k+1 and the step
+    vs = v + g0 h a, ds = d + h v + b0 h^2 a, S a1 = H^T u - alpha M vs - K (ds + beta vs), S = M + g1 h D + b1 h^2 K.
+    The forward pass stores only the accelerations (T x n); the backward sweep rebuilds d_k, v_k from them exactly
+    (the update is an explicit sum: no solve) and per step does one solve with the same factorization (S is
+    symmetric), two SpMVs and one rank-1 update on the pattern (K_bar; S's and D's dependence on K, M, alpha,
+    beta folded in), so a gradient costs about two forward runs instead of three with chunk recomputation.
+    """
+    b0, b1, g0, g1 = coeffs
+    cd, ck = g1 * h, b1 * h * h
+
+    def forward(K, Mh, rho, H, alpha, beta, S, tok, U1, d0, v0, a0, Phi):
+        def step(c, uk):
+            d, v, a = c
+            vs = v + (g0 * h) * a
+            ds = d + h * v + (b0 * h * h) * a
+            a1 = solve(S, tok, H.T @ uk - (alpha * rho) * spmv(Mh, vs) - spmv(K, ds + beta * vs))
+            d1 = ds + ck * a1
+            return (d1, vs + cd * a1, a1), (Phi @ d1, a1)
+
+        (dT, vT, _), (Y, A) = jax.lax.scan(step, (d0, v0, a0), U1)
+        return Y, (dT, vT, A)
+
+    @jax.custom_vjp
+    def core(K, Mh, rho, H, alpha, beta, S, tok, U1, d0, v0, a0, Phi):
+        return forward(K, Mh, rho, H, alpha, beta, S, tok, U1, d0, v0, a0, Phi)[0]
+
+    def fwd(K, Mh, rho, H, alpha, beta, S, tok, U1, d0, v0, a0, Phi):
+        Y, (dT, vT, A) = forward(K, Mh, rho, H, alpha, beta, S, tok, U1, d0, v0, a0, Phi)
+        return Y, (K, Mh, rho, H, alpha, beta, S, tok, U1, a0, Phi, dT, vT, A)
+
+    def bwd(res, Ybar):
+        K, Mh, rho, H, alpha, beta, S, tok, U1, a0, Phi, dT, vT, A = res
+        A_prev = jnp.concatenate([a0[None], A[:-1]], axis=0)
+
+        def back(c, xs):
+            d1, v1, db, vb, ab, Kb, rhob, Hb, alb, beb = c
+            a, a1, u1, yb = xs
+            v = v1 - h * (g0 * a + g1 * a1)  # state k from state k+1 (exact inverse of the explicit update)
+            d = d1 - h * v - h * h * (b0 * a + b1 * a1)
+            vs = v + (g0 * h) * a
+            ds = d + h * v + (b0 * h * h) * a
+            db = db + Phi.T @ yb
+            bb = solve(S, tok, ab + cd * vb + ck * db)  # rhs adjoint (S symmetric)
+            Mhbb, Kbb = spmv(Mh, bb), spmv(K, bb)
+            Mbb = rho * Mhbb
+            w = vs + cd * a1
+            Kb = Kb - bb[rows] * (ds + beta * vs + (cd * beta + ck) * a1)[cols]
+            rhob = rhob - jnp.dot(Mhbb, alpha * vs + (1.0 + cd * alpha) * a1)
+            Hb = Hb + jnp.outer(u1, bb)
+            alb = alb - jnp.dot(Mbb, w)
+            beb = beb - jnp.dot(Kbb, w)
+            vsb = vb - alpha * Mbb - beta * Kbb
+            dsb = db - Kbb
+            return (d, v, dsb, vsb + h * dsb, (g0 * h) * vsb + (b0 * h * h) * dsb, Kb, rhob, Hb, alb, beb), H @ bb
+
+        z = jnp.zeros_like(dT)
+        init = (dT, vT, z, z, z, jnp.zeros_like(K), jnp.zeros_like(rho), jnp.zeros_like(H),
+                jnp.zeros_like(alpha), jnp.zeros_like(beta))
+        c, Ub = jax.lax.scan(back, init, (A_prev, A, U1, Ybar), reverse=True)
+        _, _, db, vb, ab, Kb, rhob, Hb, alb, beb = c
+        return (Kb, jnp.zeros_like(Mh), rhob, Hb, alb, beb, jnp.zeros_like(S), None, Ub, db, vb, ab,
+                jnp.zeros_like(Phi))
+
+    core.defvjp(fwd, bwd)
+    return core
+
+
 def _checkpointed_scan(step, carry, xs, chunk_len, first):
     """``lax.scan(step, carry, xs)`` in ``jax.checkpoint``-ed chunks of ``chunk_len`` steps (the backward pass
     keeps only chunk boundaries and recomputes inside a chunk); outputs stacked after ``first``."""
@@ -204,7 +280,8 @@ class LinearRollout:
     """
 
     def __init__(self, model: FEModel, dt: float, integrator: str = "trapezoidal", *, gravity=None, z0=None,
-                 checkpoint: int = 50, solver: str = "auto", equilibrium_rtol: float = 1e-11):
+                 checkpoint: int = 50, solver: str = "auto", equilibrium_rtol: float = 1e-11,
+                 adjoint: str = "stored"):
         self.model, self.dt, self.integrator = model, float(dt), integrator
         self.coeffs = _coeffs(integrator)
         robot = getattr(model, "robot", None)
@@ -218,7 +295,19 @@ class LinearRollout:
         self._cols = jnp.asarray(pat.indices)
         self._factorize, self._solve = _make_solver(self.registry, model.n, self._rows, self._cols)
         self.spmv_sym = _symmetric_spmv(self._rows, self._cols, model.n)
+        if adjoint not in ("stored", "checkpointed"):
+            raise SoftjaxError(f"unknown adjoint {adjoint!r} (stored, checkpointed)")
+        self.adjoint = adjoint
+        self._core = _linear_adjoint_core(self._solve, self.spmv_sym, self._rows, self._cols, self.coeffs, self.dt)
+        from .linearize import marker_matrix
+
+        self._Phi = marker_matrix(model).toarray()
         self._u0 = equilibrium_function(model, rtol=equilibrium_rtol)
+        # always run as compiled computations, also when called eagerly: the equilibrium callback evaluates JAX
+        # functions on the host, and interleaving that with eager op-by-op dispatch from the main thread can
+        # deadlock (seen: an eager rollout hung in ~1 of 3 runs)
+        self._linearization_jit = jax.jit(self._linearization)
+        self._run_jit = jax.jit(self._run, static_argnums=(2, 3))
 
     def default_params(self) -> RolloutParams:
         r = getattr(self.model, "robot", None)
@@ -232,6 +321,9 @@ class LinearRollout:
 
     def linearization(self, params: RolloutParams):
         """(u_eq, K_data, M_data, H) at q0(E) — all differentiable."""
+        return self._linearization_jit(RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params)))
+
+    def _linearization(self, params: RolloutParams):
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
         mat = Material(p.young_modulus, p.poisson_ratio, p.density)
         u_eq = self._u0(mat, self.z0, self.g)
@@ -242,12 +334,14 @@ class LinearRollout:
 
     def __call__(self, params: RolloutParams, Z, *, initial: str = "equilibrium"):
         """Marker positions (T+1, k, 3) in m for pressures Z (T+1, m) in Pa."""
-        return self._run(params, Z, initial, None)
+        return self._run_jit(RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params)), jnp.asarray(Z),
+                             initial, None)
 
     def states(self, params: RolloutParams, Z, *, stride: int = 1, initial: str = "equilibrium"):
         """Snapshots of the state every ``stride`` steps (eq. 13): dict with "acceleration", "velocity",
         "displacement" (d = q - q0), each (T // stride, n), at t = stride*dt, 2*stride*dt, ..."""
-        return self._run(params, Z, initial, int(stride))
+        return self._run_jit(RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params)), jnp.asarray(Z),
+                             initial, int(stride))
 
     def _run(self, params, Z, initial, stride):
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
@@ -300,6 +394,11 @@ class LinearRollout:
 
             _, snaps = jax.lax.scan(block, (d0, v0, a0), U[1:].reshape(T // stride, stride, -1))
             return snaps
+        if self.adjoint == "stored":
+            Mh = jax.lax.stop_gradient(self.model.mass_values(jnp.asarray(1.0)))  # M = rho Mh
+            Y = self._core(K, Mh, p.density, H, p.alpha, p.beta, S, tokS, U[1:], d0, v0, a0, jnp.asarray(self._Phi))
+            y0 = markers(jnp.zeros(n))
+            return jnp.concatenate([markers(d0)[None], y0[None] + Y.reshape(T, *y0.shape)], axis=0)
         return _checkpointed_scan(step, (d0, v0, a0), U[1:], self.checkpoint, markers(d0))
 
 
@@ -326,6 +425,12 @@ class NonlinearRollout:
         return self.lin.default_params()
 
     def __call__(self, params: RolloutParams, Z):
+        """Marker positions (T+1, k, 3) in m for pressures Z (T+1, m) in Pa (compiled; see LinearRollout)."""
+        if not hasattr(self, "_call_jit"):
+            self._call_jit = jax.jit(self._call)
+        return self._call_jit(RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params)), jnp.asarray(Z))
+
+    def _call(self, params: RolloutParams, Z):
         lin, model = self.lin, self.model
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
         Z = jnp.asarray(Z, dtype=jnp.float64)
@@ -509,10 +614,16 @@ class ReducedRollout:
         return u_eq, E[: 2 * r, : 2 * r], E[: 2 * r, 2 * r :], Kr, Hr
 
     def __call__(self, params: RolloutParams, Z, *, rates: bool = False, basis=None):
+        if not hasattr(self, "_call_jit"):  # compiled also when called eagerly (see LinearRollout)
+            self._call_jit = jax.jit(self._call, static_argnums=(2,))
+        V = self.V if basis is None else self._check_basis(basis)
+        return self._call_jit(RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params)), jnp.asarray(Z),
+                              bool(rates), V)
+
+    def _call(self, params, Z, rates, V):
         Z = jnp.asarray(Z, dtype=jnp.float64)
         if Z.ndim != 2 or Z.shape[1] != self.model.m:
             raise SoftjaxError(f"Z must have shape (steps + 1, {self.model.m}), got {Z.shape}")
-        V = self.V if basis is None else self._check_basis(basis)
         u_eq, Ph, Ga, Kr, Hr = self.discretization(params, V)
         U = Z - self.lin.z0[None, :]
         r = V.shape[1]

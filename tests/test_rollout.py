@@ -159,3 +159,19 @@ def test_reduced_rollout_gradients_match_finite_differences(setup, reduced):
         up[i], dn[i] = p[i] + h, p[i] - h
         fd = (float(loss(RolloutParams(*up))) - float(loss(RolloutParams(*dn)))) / (2 * h)
         assert abs(float(g[i]) - fd) <= 1e-3 * abs(fd), (name, float(g[i]), fd)
+
+
+def test_stored_and_checkpointed_adjoints_agree(setup, arm_model):
+    """The hand-written reverse sweep (default) and JAX's autodiff of the checkpointed scan give the same gradient."""
+    ro, sched, Z = setup
+    chk = LinearRollout(arm_model, 0.01, checkpoint=16, adjoint="checkpointed")
+    p = ro.default_params()
+    w = np.random.default_rng(0).normal(size=(Z.shape[0], len(arm_model.marker_names), 3))
+
+    def grads(r):
+        return jax.grad(lambda q, Z_: jnp.sum(w * r(q, Z_)), argnums=(0, 1))(p, jnp.asarray(Z))
+
+    (gp_s, gZ_s), (gp_c, gZ_c) = grads(ro), grads(chk)
+    for name, a, b in zip(p._fields, gp_s, gp_c):
+        assert abs(float(a) - float(b)) <= 1e-7 * abs(float(b)) + 1e-300, name
+    np.testing.assert_allclose(np.asarray(gZ_s), np.asarray(gZ_c), rtol=1e-7, atol=1e-7 * np.abs(gZ_c).max())
