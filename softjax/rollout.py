@@ -38,6 +38,15 @@ from .linalg import SparseSolver
 __all__ = ["RolloutParams", "LinearRollout", "NonlinearRollout", "ReducedRollout", "FactorRegistry"]
 
 
+def _settled(out, *inputs):
+    """``out``, waited for when the inputs are concrete (an eager call). The equilibrium and nonlinear-step
+    callbacks evaluate JAX functions on the host; eager ops dispatched by the main thread while such a
+    computation is in flight can deadlock against them (seen: an eager rollout hung in 2 of 3 runs)."""
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(inputs)):
+        return out
+    return jax.block_until_ready(out)
+
+
 class RolloutParams(NamedTuple):
     """Differentiable parameters of a rollout (SI): E (Pa), nu, rho (kg/m^3), alpha (1/s), beta (s)."""
 
@@ -321,7 +330,8 @@ class LinearRollout:
 
     def linearization(self, params: RolloutParams):
         """(u_eq, K_data, M_data, H) at q0(E) — all differentiable."""
-        return self._linearization_jit(RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params)))
+        p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
+        return _settled(self._linearization_jit(p), p)
 
     def _linearization(self, params: RolloutParams):
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
@@ -334,14 +344,14 @@ class LinearRollout:
 
     def __call__(self, params: RolloutParams, Z, *, initial: str = "equilibrium"):
         """Marker positions (T+1, k, 3) in m for pressures Z (T+1, m) in Pa."""
-        return self._run_jit(RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params)), jnp.asarray(Z),
-                             initial, None)
+        p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
+        return _settled(self._run_jit(p, jnp.asarray(Z), initial, None), p, Z)
 
     def states(self, params: RolloutParams, Z, *, stride: int = 1, initial: str = "equilibrium"):
         """Snapshots of the state every ``stride`` steps (eq. 13): dict with "acceleration", "velocity",
         "displacement" (d = q - q0), each (T // stride, n), at t = stride*dt, 2*stride*dt, ..."""
-        return self._run_jit(RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params)), jnp.asarray(Z),
-                             initial, int(stride))
+        p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
+        return _settled(self._run_jit(p, jnp.asarray(Z), initial, int(stride)), p, Z)
 
     def _run(self, params, Z, initial, stride):
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
@@ -425,12 +435,7 @@ class NonlinearRollout:
         return self.lin.default_params()
 
     def __call__(self, params: RolloutParams, Z):
-        """Marker positions (T+1, k, 3) in m for pressures Z (T+1, m) in Pa (compiled; see LinearRollout)."""
-        if not hasattr(self, "_call_jit"):
-            self._call_jit = jax.jit(self._call)
-        return self._call_jit(RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params)), jnp.asarray(Z))
-
-    def _call(self, params: RolloutParams, Z):
+        """Marker positions (T+1, k, 3) in m for pressures Z (T+1, m) in Pa."""
         lin, model = self.lin, self.model
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
         Z = jnp.asarray(Z, dtype=jnp.float64)
@@ -516,7 +521,7 @@ class NonlinearRollout:
 
         step_a.defvjp(fwd, bwd)
 
-        u_init = lin._u0(mat, Z[0], g)  # equilibrium under the first pressures
+        u_init = _settled(lin._u0(mat, Z[0], g), p, Z)  # equilibrium under the first pressures
 
         def step(carry, z1):
             u0, v0, a0 = carry
@@ -617,8 +622,8 @@ class ReducedRollout:
         if not hasattr(self, "_call_jit"):  # compiled also when called eagerly (see LinearRollout)
             self._call_jit = jax.jit(self._call, static_argnums=(2,))
         V = self.V if basis is None else self._check_basis(basis)
-        return self._call_jit(RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params)), jnp.asarray(Z),
-                              bool(rates), V)
+        p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
+        return _settled(self._call_jit(p, jnp.asarray(Z), bool(rates), V), p, Z, V)
 
     def _call(self, params, Z, rates, V):
         Z = jnp.asarray(Z, dtype=jnp.float64)
