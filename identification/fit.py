@@ -37,7 +37,7 @@ from softjax.rollout import LinearRollout, NonlinearRollout, ReducedRollout, Rol
 from softjax.schedule import PressureSchedule
 
 from .recordings import MarkerRecording
-from .registration import estimate_frame_and_offset, rotation_matrix, rotation_vector, rotation_vector_j
+from .registration import estimate_frame_and_offset, kabsch, rotation_matrix, rotation_vector
 
 __all__ = ["Recording", "FitResult", "fit_parameters", "PARAMETERS"]
 
@@ -75,8 +75,8 @@ class FitResult:
     initial: dict
     simulator: str = "reduced"
     rounds: list = dataclasses.field(default_factory=list)  # per basis round: iterations so far, parameters
-    reduction_check_m: float | None = None
-    timings: dict = dataclasses.field(default_factory=dict)  # seconds per phase  # reduced model: max marker change with twice the modes
+    reduction_check_m: float | None = None  # reduced model: max marker change with twice the modes
+    timings: dict = dataclasses.field(default_factory=dict)  # seconds per phase
     at_bounds: list = dataclasses.field(default_factory=list)  # parameters that ended on a bound (not converged)
     presearch: list = dataclasses.field(default_factory=list)  # (E, rms of the frame/offset fit) of the E grid
     simulated: list = dataclasses.field(default_factory=list, repr=False)  # per recording (F, k, 3) model frame
@@ -353,16 +353,12 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
             if not rot_fit:
                 out.append((th[j:j + 3], th[j + 3:j + 6] * 1e-3))
                 continue
-            W = jnp.sum(w)
-            pc, qc = jnp.sum(w * P, (0, 1)) / W, jnp.sum(w * Q, (0, 1)) / W
             if not can_rot[i]:
-                out.append((jnp.zeros(3), qc - pc))
+                W = jnp.sum(w)
+                out.append((jnp.zeros(3), jnp.sum(w * (Q - P), (0, 1)) / W))
                 continue
-            Hm = jnp.einsum("fki,fkj->ij", (P - pc) * w, Q - qc)
-            U, _, Vt = jnp.linalg.svd(Hm)
-            dd = jnp.sign(jnp.linalg.det(Vt.T @ U.T))
-            R = Vt.T @ jnp.diag(jnp.array([1.0, 1.0, 1.0]).at[2].set(dd)) @ U.T
-            out.append((rotation_vector_j(R), qc - R @ pc))
+            R, t = kabsch(P.reshape(-1, 3), Q.reshape(-1, 3), d["mask"].reshape(-1))
+            out.append((rotation_vector(R), t))
         return out
 
     def loss_mm2(th_opt, V=None):

@@ -8,15 +8,18 @@ __all__ = ["kabsch", "rotation_matrix", "rotation_vector", "non_collinear", "est
 
 
 def kabsch(P, Q, w=None):
-    """(R, t) minimising sum_i w_i |R P_i + t - Q_i|^2 over rotations (det R = +1). P, Q: (N, 3)."""
-    P, Q = np.asarray(P, float), np.asarray(Q, float)
-    w = np.ones(len(P)) if w is None else np.asarray(w, float)
-    w = w / w.sum()
+    """(R, t) minimising sum_i w_i |R P_i + t - Q_i|^2 over rotations (det R = +1). P, Q: (N, 3); numpy or JAX
+    arrays (traceable: the fit calls it inside its loss)."""
+    import jax.numpy as jnp
+
+    P, Q = jnp.asarray(P, jnp.float64), jnp.asarray(Q, jnp.float64)
+    w = jnp.ones(P.shape[0]) if w is None else jnp.asarray(w, jnp.float64)
+    w = w / jnp.sum(w)
     pc, qc = w @ P, w @ Q
     H = (P - pc).T @ ((Q - qc) * w[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    U, _, Vt = jnp.linalg.svd(H)
+    d = jnp.sign(jnp.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ jnp.diag(jnp.array([1.0, 1.0, 1.0]).at[2].set(jnp.where(d == 0, 1.0, d))) @ U.T
     return R, qc - R @ pc
 
 
@@ -35,20 +38,10 @@ def rotation_matrix(w):
 
 
 def rotation_vector(R):
-    """Inverse of :func:`rotation_matrix` (angle < pi)."""
-    R = np.asarray(R, float)
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    th = np.arccos(c)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if th < 1e-8:
-        return 0.5 * v
-    return th / (2.0 * np.sin(th)) * v
-
-
-def rotation_vector_j(R):
-    """:func:`rotation_vector` in JAX (traceable; angle < pi)."""
+    """Inverse of :func:`rotation_matrix` (angle < pi); numpy or JAX arrays (traceable)."""
     import jax.numpy as jnp
 
+    R = jnp.asarray(R, jnp.float64)
     c = jnp.clip((jnp.trace(R) - 1.0) / 2.0, -1.0, 1.0)
     th = jnp.arccos(c)
     v = jnp.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
@@ -96,7 +89,7 @@ def estimate_frame_and_offset(times, measured, Ysim, dt, *, max_offset=0.5, step
             continue
         P, Q = measured[ok], S[ok]
         if can_rotate:
-            R, t = kabsch(P, Q)
+            R, t = (np.asarray(a) for a in kabsch(P, Q))
         else:
             R, t = np.eye(3), (Q - P).mean(0)
         res = np.sqrt(np.mean(np.sum((P @ R.T + t - Q) ** 2, axis=1)))

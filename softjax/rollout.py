@@ -553,9 +553,7 @@ class ReducedRollout:
                  n_modes: int = 16, gravity=None, z0=None, solver: str = "auto"):
         self.lin = LinearRollout(model, dt, gravity=gravity, z0=z0, solver=solver)
         self.model, self.dt, self.n_modes, self.solver = model, float(dt), int(n_modes), solver
-        from .linearize import marker_matrix
-
-        self._Phi = marker_matrix(model).toarray()
+        self._Phi = self.lin._Phi  # dense marker matrix (p, n)
         if basis is None:
             basis = self.basis_at(reference if reference is not None else self.lin.default_params())
         self.set_basis(basis)
