@@ -607,8 +607,8 @@ class _LinearBatches:
 
         def body(lin, Z):
             ro._fixed = lin
-            try:
-                out = jax.vmap(lambda z: ro.states(params, z, stride=stride))(Z)
+            try:  # the uncompiled body: a compiled ``states`` would cache (and later leak) the traced ``lin``
+                out = jax.vmap(lambda z: ro._run(params, z, "equilibrium", stride))(Z)
             finally:
                 ro._fixed = None
             return tuple(out[q] for q in quantities)

@@ -175,6 +175,17 @@ def test_snapshots_equal_direct_linear_rollout(arm_model, arm_robot, tmp_path):
     assert np.abs(sn.load_snapshots(plain, "displacement") - r).max() <= 1e-9 * np.abs(r).max()
 
 
+def test_same_job_twice_in_one_process(arm_model, arm_robot, tmp_path):
+    """A second job of the same shapes re-traces the batch function: nothing of the first trace may leak into it
+    (a compiled ``states`` inside the traced body once cached the first trace's linearization tracer)."""
+    sched = sn.schedule_set("single", arm_robot.actuator_names, amplitude=20e3, dt=0.01)[:2]
+    kw = dict(duration=0.05, dt=0.01, quantities="displacement", batch_size=2, progress=False)
+    a = sn.load_snapshots(sn.generate_snapshots(arm_model, sched, out=tmp_path / "a.h5", **kw), "displacement")
+    b = sn.load_snapshots(sn.generate_snapshots(arm_model, sched, out=tmp_path / "b.h5", **kw), "displacement")
+    assert a.shape == (arm_model.n, 10) and np.abs(a).max() > 0
+    np.testing.assert_array_equal(a, b)
+
+
 def test_nonlinear_small_amplitude_close_to_linear(arm_model, arm_robot, tmp_path):
     sched = sn.schedule_set("single", arm_robot.actuator_names, amplitude=500.0, dt=0.01)[0:1]
     kw = dict(duration=0.02, dt=0.01, quantities="acceleration,displacement", progress=False)
