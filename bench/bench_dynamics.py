@@ -1,6 +1,6 @@
 """Dynamics benchmarks (issue 3): step rates of the full-order models, gradient cost, backward memory.
 
-    python bench/bench_dynamics.py [--mesh paper] [--steps 200] [--grad-steps 500]
+    python bench/bench_dynamics.py [--mesh paper] [--steps 200] [--grad-steps 500] [--only-rates | --only-gradient]
 
 Baseline for the nonlinear step rate: the paper's SOFA run, 1.5 frames/s on an Intel i7 for 11,810 nodes
 (Remark 1; SOFA is not installed here, so that number is quoted, not re-measured).
@@ -44,14 +44,19 @@ def step_rates(mesh, steps):
     for integ in ("trapezoidal", "backward-euler"):
         sim = sj.LinearSimulator(lin, 0.01, integ)
         # baseline: the generic step (two SpMVs D vs, K ds + one solve) vs the Rayleigh one-SpMV step
-        sim._rayleigh = False
+        # three timed runs each, alternating, the median reported (the VM's timings scatter by +-10 %)
+        r_fast, r_gen = [], []
         sim.run(sched, 0.1)
-        tr0 = sim.run(sched, steps * 0.01)
-        sim._rayleigh = None
-        sim.run(sched, 0.1)
-        tr = sim.run(sched, steps * 0.01)
-        out[f"linear_{integ}_steps_per_s"] = steps / tr.seconds
-        out[f"linear_{integ}_generic_steps_per_s"] = steps / tr0.seconds
+        for _ in range(3):
+            sim._rayleigh = False
+            tr0 = sim.run(sched, steps * 0.01)
+            r_gen.append(steps / tr0.seconds)
+            sim._rayleigh = None
+            tr = sim.run(sched, steps * 0.01)
+            r_fast.append(steps / tr.seconds)
+        out[f"linear_{integ}_steps_per_s"] = float(np.median(r_fast))
+        out[f"linear_{integ}_steps_per_s_runs"] = [round(r, 1) for r in r_fast]
+        out[f"linear_{integ}_generic_steps_per_s"] = float(np.median(r_gen))
         out[f"linear_{integ}_max_marker_diff_m"] = float(np.abs(tr.markers - tr0.markers).max())
     n = max(20, steps // 2)
     for integ in ("trapezoidal", "backward-euler"):
@@ -108,6 +113,7 @@ def main():
     ap.add_argument("--grad-steps", type=int, default=500)
     ap.add_argument("--grad-mesh", default=None, help="mesh for the gradient benchmark (default: --mesh)")
     ap.add_argument("--only-gradient", action="store_true", help="skip the step rates")
+    ap.add_argument("--only-rates", action="store_true", help="skip the gradient cost")
     ap.add_argument("--_sub", nargs=4, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a._sub:
@@ -123,15 +129,18 @@ def main():
     grads = {}
     # each in its own process (peak RSS per mode); the two adjoints side by side: the stored-acceleration reverse
     # sweep (default) and JAX autodiff of the checkpointed scan (chunks of 25 steps recomputed)
-    for mode, adj in (("forward", "stored"), ("gradient", "stored"), ("gradient", "checkpointed")):
+    for mode, adj in () if a.only_rates else (("forward", "stored"), ("gradient", "stored"),
+                                              ("gradient", "checkpointed")):
         r = subprocess.run([sys.executable, __file__, "--_sub", gm, str(a.grad_steps), mode, adj],
                            capture_output=True, text=True, check=True)
         grads[mode if mode == "forward" else f"gradient_{adj}"] = json.loads(r.stdout.strip().splitlines()[-1])
-    grads["gradient"] = grads["gradient_stored"]
-    result = {"info": info, "rates": rates, "gradient": grads,
-              "gradient_over_forward": grads["gradient"]["seconds"] / grads["forward"]["seconds"],
-              "checkpointed_gradient_over_forward": grads["gradient_checkpointed"]["seconds"]
-              / grads["forward"]["seconds"]}
+    result = {"info": info, "rates": rates}
+    if grads:
+        grads["gradient"] = grads["gradient_stored"]
+        result.update(gradient=grads,
+                      gradient_over_forward=grads["gradient"]["seconds"] / grads["forward"]["seconds"],
+                      checkpointed_gradient_over_forward=grads["gradient_checkpointed"]["seconds"]
+                      / grads["forward"]["seconds"])
     print(json.dumps(result, indent=1))
     print()
     if rates:
@@ -143,6 +152,8 @@ def main():
                 print(f"  {k:48s} {v:8.2e}")
         print(f"  SOFA nonlinear (paper, i7, quoted)          1.5 fps -> "
               f"{rates['nonlinear_trapezoidal_steps_per_s'] / 1.5:.1f}x")
+    if not grads:
+        return
     gf = grads["forward"]
     print(f"gradient on arm_{gm}, {a.grad_steps} steps at 120 Hz: forward {gf['seconds']:.2f} s, "
           f"peak RSS {gf['peak_rss_mb']:.0f} MB")

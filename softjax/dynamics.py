@@ -158,6 +158,11 @@ class LinearSimulator:
         S = (self.M + (g1 * h) * self.D + (b1 * h * h) * self.K).tocsc()
         self.S = self._solver.factorize(S)
         self._Mf = SparseSolver(solver).factorize(self.M.tocsc()) if (b0 or g0) else None
+        # the mass with its structural zeros dropped (M is stored on K's 3x3-block pattern, 2/3 of it zero): the
+        # Rayleigh step's one SpMV is M a, a third of K's memory traffic (K a follows from S a = rhs)
+        self._Mc = self.M.copy()
+        self._Mc.eliminate_zeros()
+        self._Kf = None
         self.Phi = lin.C[:, lin.n:].tocsr()
         if lin.markers_q0 is None:
             raise SoftjaxError("the linearization has no marker positions (markers_q0)")
@@ -174,9 +179,11 @@ class LinearSimulator:
 
     def equilibrium(self, z) -> np.ndarray:
         """Static linear response d = K^-1 H^T (z - z0)."""
-        from .linalg import factorize
+        if self._Kf is None:  # factorized once, kept for later runs
+            from .linalg import factorize
 
-        return factorize(self.K.tocsc()).solve(self.Ht @ (np.asarray(z) - self.lin.z0))
+            self._Kf = factorize(self.K.tocsc())
+        return self._Kf.solve(self.Ht @ (np.asarray(z) - self.lin.z0))
 
     def run(self, schedule: PressureSchedule, duration: float, *, initial="equilibrium", d0=None, v0=None,
             stride: int | None = None, progress: bool = False, feedback=None) -> Trajectory:
@@ -223,16 +230,17 @@ class LinearSimulator:
                 a = self.S.solve(self.Ht @ U[k] - self.D @ vs - self.K @ ds)
             else:
                 # D = aM + bK: D vs + K ds from the products M v, K v, K d, M a, K a carried along, so a step
-                # costs one SpMV (K a) and one solve; M a follows from S a = rhs. Re-synchronised every 64 steps.
+                # costs one SpMV (M a, on the mass's own nonzeros) and one solve; K a follows from
+                # S a = (1 + cd a) M a + (cd b + ck) K a = rhs. Re-synchronised every 64 steps.
                 if (k - 1) % 64 == 0:
-                    Mv, Kv, Kd, Ma, Ka = self.M @ v, self.K @ v, self.K @ d, self.M @ a, self.K @ a
+                    Mv, Kv, Kd, Ma, Ka = self._Mc @ v, self.K @ v, self.K @ d, self._Mc @ a, self.K @ a
                 Mvs = Mv + (g0 * h) * Ma
                 Kvs = Kv + (g0 * h) * Ka
                 Kds = Kd + h * Kv + (b0 * h * h) * Ka
                 rhs = self.Ht @ U[k] - al * Mvs - be * Kvs - Kds
                 a = self.S.solve(rhs)
-                Ka = self.K @ a
-                Ma = (rhs - (cd * be + ck) * Ka) / (1.0 + cd * al)
+                Ma = self._Mc @ a
+                Ka = (rhs - (1.0 + cd * al) * Ma) / (cd * be + ck)
                 Mv = Mvs + (g1 * h) * Ma
                 Kv = Kvs + (g1 * h) * Ka
                 Kd = Kds + (b1 * h * h) * Ka

@@ -520,6 +520,8 @@ def _fast_rollout_class():
             self._fixed = None
             blocks = _block_structure(model.pattern) if fast else None
             self._block = _block_spmv(blocks, model.n) if blocks is not None else None
+            if self._block is not None:  # no gradients through snapshots: the block product also in the step
+                self.spmv_sym = self._block
             self.nogil = bool(fast and NoGilSolver.available())
             if self.nogil:
                 self.registry._solver = NoGilSolver()

@@ -128,6 +128,12 @@ def test_fast_paths_match_reference(arm_model, arm_gravity):
     generic = sim.run(sched, 1.5)
     assert np.abs(fast.markers - generic.markers).max() < 1e-10
     assert np.abs(generic.markers - generic.markers[0]).max() > 1e-3
+    # K a is recovered from S a = rhs (not multiplied): also exact for backward Euler and a small step
+    for integ, dt in (("backward-euler", 0.01), ("trapezoidal", 1e-3)):
+        sim = LinearSimulator(lin, dt, integ)
+        fast = sim.run(sched, 0.3)
+        sim._rayleigh = False
+        assert np.abs(fast.markers - sim.run(sched, 0.3).markers).max() < 1e-10, integ
     tight = NonlinearSimulator(model, 0.01, reference_u=arm_gravity.u, rtol=1e-9, utol=0.0).run(sched, 0.3,
                                                                                                  u0=arm_gravity.u)
     default = NonlinearSimulator(model, 0.01, reference_u=arm_gravity.u)
