@@ -1,13 +1,15 @@
 """Snapshot throughput (issue 3): linear model on arm_coarse, 1 vs 2 forced host devices, same batch.
 
     python bench/bench_snapshots.py [--schedules 96] [--batch 16] [--duration 0.5] [--dt 0.01] [--devices 1,2]
-                                    [--mode fast|plain|both] [--repeat 1]
+                                    [--mode fast|generic|plain|all] [--repeat 1]
 
 Each configuration runs in its own subprocess (``XLA_FLAGS=--xla_force_host_platform_device_count=D``) through
 ``softjax.snapshots.generate_snapshots`` (HDF5 writes included). Throughput is measured in steady state: from the
 flush of the first batch (which includes compilation) to the end. ``fast`` is the default snapshot path (fixed
-linearization, block SpMV, GIL-free CHOLMOD solves), ``plain`` is ``LinearRollout.states`` as it is (the
-linearization recomputed in every call, scikit-sparse solves). The load average before each run is printed:
+linearization, the batched Rayleigh step: one mass product + one multi-RHS GIL-free CHOLMOD solve per step),
+``generic`` the same with ``vmap`` of the generic step (two block SpMVs D v, K d per step;
+``SOFTJAX_SNAPSHOT_STEP=generic``), ``plain`` is ``LinearRollout.states`` as it is (the linearization recomputed in
+every call, scikit-sparse solves). The load average before each run is printed:
 another busy process on a 2-core machine caps any multi-device speed-up.
 """
 
@@ -33,12 +35,13 @@ def worker(args):
 
     import softjax as sj
 
-    stamps = []
+    stamps, wall = [], []
 
     class H(logging.Handler):
         def emit(self, record):
             if "flushed" in record.getMessage():
                 stamps.append(time.perf_counter())
+                wall.append(time.time())
 
     sn.log.addHandler(H())
     sn.log.setLevel(logging.INFO)
@@ -50,17 +53,18 @@ def worker(args):
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(args.repeat):
             stamps.clear()
+            wall.clear()
             t0 = time.perf_counter()
             sn.generate_snapshots(model, scheds, duration=args.duration, dt=args.dt, out=Path(tmp) / f"s{rep}.h5",
                                   quantities=args.quantity, stride=args.stride, batch_size=args.batch,
-                                  progress=False, fast=args.mode == "fast")
+                                  progress=False, fast=args.mode != "plain")
             total = time.perf_counter() - t0
             n_steady = len(scheds) - args.batch
             dt_steady = stamps[-1] - stamps[0]
             results.append(dict(
                 total_s=total, first_batch_s=stamps[0] - t0, steady_s=dt_steady,
                 snapshots_per_s=n_steady * (steps // args.stride) / dt_steady,
-                schedule_steps_per_s=n_steady * steps / dt_steady))
+                schedule_steps_per_s=n_steady * steps / dt_steady, flush_times=list(wall)))
     best = max(results, key=lambda r: r["schedule_steps_per_s"])
     best.update(devices=len(jax.local_devices()), nogil=sn.NoGilSolver.available(), mode=args.mode,
                 pool=os.environ.get("PJRT_NPROC", ""))
@@ -73,6 +77,7 @@ def run(devices, args, mode):
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
     env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={devices}"])
     env.pop("PJRT_NPROC", None)
+    env["SOFTJAX_SNAPSHOT_STEP"] = "generic" if mode == "generic" else "rayleigh"
     cmd = [sys.executable, __file__, "--_worker", "--schedules", str(args.schedules), "--batch", str(args.batch),
            "--duration", str(args.duration), "--dt", str(args.dt), "--stride", str(args.stride),
            "--quantity", args.quantity, "--mode", mode, "--repeat", str(args.repeat)]
@@ -86,6 +91,37 @@ def run(devices, args, mode):
     return res
 
 
+def ceiling(args):
+    """Two independent one-device processes at once: the machine's own limit for two-way parallelism of this job
+    (no sharding, no shared interpreter). Aggregate throughput over the window where both are in steady state."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
+    env["XLA_FLAGS"] = " ".join(flags + ["--xla_force_host_platform_device_count=1"])
+    env.pop("PJRT_NPROC", None)
+    cmd = [sys.executable, __file__, "--_worker", "--schedules", str(args.schedules), "--batch", str(args.batch),
+           "--duration", str(args.duration), "--dt", str(args.dt), "--stride", str(args.stride),
+           "--quantity", args.quantity, "--mode", "fast", "--repeat", "1"]
+    procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    res = []
+    for p in procs:
+        out, err = p.communicate()
+        lines = [ln for ln in out.splitlines() if ln.startswith("RESULT ")]
+        if p.returncode or not lines:
+            raise SystemExit(f"ceiling worker failed:\n{err[-3000:]}")
+        res.append(json.loads(lines[-1][7:]))
+    lo = max(r["flush_times"][0] for r in res)
+    hi = min(r["flush_times"][-1] for r in res)
+    steps = int(round(args.duration / args.dt))
+    if hi <= lo:
+        raise SystemExit("the two processes' steady phases did not overlap: use more --schedules")
+    # batches flushed inside the common window (a batch counts for the interval that ends at its flush)
+    n = sum(sum(1 for t in r["flush_times"][1:] if lo < t <= hi) for r in res)
+    agg = n * args.batch * steps / (hi - lo)
+    return agg, hi - lo, [r["schedule_steps_per_s"] for r in res]
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--schedules", type=int, default=96, help="random on/off combinations")
@@ -95,8 +131,10 @@ def main():
     p.add_argument("--stride", type=int, default=1)
     p.add_argument("--quantity", default="acceleration")
     p.add_argument("--devices", default="1,2")
-    p.add_argument("--mode", default="fast", choices=["fast", "plain", "both"])
+    p.add_argument("--mode", default="fast", choices=["fast", "generic", "plain", "all"])
     p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--ceiling", action="store_true",
+                   help="also run two independent 1-device processes at once (the machine's two-way limit)")
     p.add_argument("--_worker", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args._worker:
@@ -104,7 +142,7 @@ def main():
     if args.schedules <= args.batch:
         raise SystemExit("--schedules must exceed --batch (the first batch, with compilation, is not timed)")
     devs = [int(d) for d in args.devices.split(",")]
-    modes = ["fast", "plain"] if args.mode == "both" else [args.mode]
+    modes = ["fast", "generic", "plain"] if args.mode == "all" else [args.mode]
     print(f"arm_coarse, linear model, {args.schedules} schedules of {int(round(args.duration / args.dt))} steps "
           f"(dt {args.dt:g} s, stride {args.stride}), batch {args.batch}, {args.quantity}; {os.cpu_count()} CPUs")
     print(f"{'mode':6s} {'devices':>7s} {'snapshots/s':>12s} {'sched-steps/s':>14s} {'first batch s':>14s} "
@@ -120,6 +158,12 @@ def main():
                 if d != 1:
                     ratio = res[d]["schedule_steps_per_s"] / res[1]["schedule_steps_per_s"]
                     print(f"{mode}: {d} devices / 1 device = {ratio:.2f}x (goal >= 1.6x)")
+        if args.ceiling and mode == "fast" and 1 in res:
+            agg, window, each = ceiling(args)
+            print(f"ceiling: 2 independent 1-device processes at once: {agg:.1f} sched-steps/s together over a "
+                  f"{window:.1f} s common window (each alone in its steady phase: "
+                  f"{', '.join(f'{e:.0f}' for e in each)}) = {agg / res[1]['schedule_steps_per_s']:.2f}x one "
+                  "device alone", flush=True)
 
 
 if __name__ == "__main__":

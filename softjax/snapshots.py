@@ -11,21 +11,28 @@ animation) and ``"random:N"`` (N random piecewise-constant schedules, seeded). T
 to ``amplitude`` at t = dt and hold it, so every snapshot is a transient from the rest equilibrium (under
 gravity). Amplitudes above an actuator's ``max_pressure`` are clipped (one warning).
 
-Linear model (default): :class:`softjax.rollout.LinearRollout` ``.states(params, Z, stride=k)`` under
-``jax.vmap`` over schedules (its CHOLMOD callback receives the whole batch: one multi-right-hand-side solve per
-step), jitted once per batch shape (the last batch is padded with zero schedules), with the batch axis split
-over all local devices (``jax.sharding.Mesh`` with axis ``"batch"``, inputs placed with
-``NamedSharding(mesh, PartitionSpec("batch"))``, the body under ``jax.shard_map`` so that every device calls
-the sparse solver on its own shard). Three changes to the plain call (1.7x faster on one device, and what
-lets device shards overlap at all; measured 1 vs 2 devices: ``bench/bench_snapshots.py``):
+Linear model (default): the linearized trapezoidal / backward-Euler step of
+:class:`softjax.rollout.LinearRollout` for a whole batch of schedules at once, jitted once per batch shape (the last
+batch is padded with zero schedules), with the batch axis split over all local devices (``jax.sharding.Mesh``
+with axis ``"batch"``, inputs placed with ``NamedSharding(mesh, PartitionSpec("batch"))``, the body under
+``jax.shard_map`` so that every device calls the sparse solver on its own shard). What makes it fast (measured,
+1 vs 2 devices and against the plain call: ``bench/bench_snapshots.py``):
 
 * the linearization (q0(E), K, M, H) is computed once per job and passed to the jitted batch function as an
   argument (the plain ``states`` call re-solves the equilibrium and re-assembles K in every call);
-* the sparse solves go through CHOLMOD by ``ctypes``, which releases the GIL, so the solves of the device shards
-  run in parallel (scikit-sparse's ``solve_A`` holds the GIL: two threads were no faster than one);
-* the stiffness/damping products use the 3x3 node-block structure of the pattern with a ``jax.vmap`` rule that
-  multiplies the whole batch at once, batch as the minor axis (``custom_vmap``): ~6x faster than the CSR
-  ``segment_sum`` under vmap on the arm, identical up to summation order.
+* one multi-right-hand-side solve per step for the device's whole shard, through CHOLMOD by ``ctypes``
+  (``cholmod_solve2`` reading and writing the (B, n) rows in place), which releases the GIL, so the solves of
+  the device shards run in parallel (scikit-sparse's ``solve_A`` holds the GIL: two threads were no faster
+  than one);
+* with Rayleigh damping D = aM + bK (always, here) a step needs one mass product instead of the two products
+  D v, K d: the products M v, K v, K d, M a, K a are carried along, K a following from S a = rhs, and are
+  recomputed exactly every ~64 steps (as :class:`softjax.dynamics.LinearSimulator`); the mass product runs in
+  the same host call as the solve (``cholmod_sdmult``, GIL-free), so a device's step is one single-threaded
+  host call plus a few fused vector updates (``SOFTJAX_SNAPSHOT_HOST_MASS=0``: the product in XLA instead;
+  ``SOFTJAX_SNAPSHOT_STEP=generic``: ``vmap`` of the generic two-product step);
+* the stiffness products (the exact recomputations; every step in the generic step) use the 3x3 node-block
+  structure of the pattern with the batch as the minor axis (a ``custom_vmap`` rule for the generic step):
+  ~6x faster than the CSR ``segment_sum`` under vmap on the arm, identical up to summation order.
 
 ``fast=False`` runs ``LinearRollout.states`` as it is (the code path of a direct call), for comparison.
 
@@ -341,6 +348,12 @@ def _cholmod():
                 lib.cholmod_factorize.argtypes = [P(_CSparse), vp, vp]
                 lib.cholmod_solve.argtypes = [ctypes.c_int, vp, P(_CDense), vp]
                 lib.cholmod_solve.restype = P(_CDense)
+                lib.cholmod_solve2.argtypes = [ctypes.c_int, vp, P(_CDense), vp, P(P(_CDense)), vp, P(vp), P(vp),
+                                               vp]
+                lib.cholmod_solve2.restype = ctypes.c_int
+                dbl2 = ctypes.c_double * 2
+                lib.cholmod_sdmult.argtypes = [P(_CSparse), ctypes.c_int, dbl2, dbl2, P(_CDense), P(_CDense), vp]
+                lib.cholmod_sdmult.restype = ctypes.c_int
                 lib.cholmod_free_dense.argtypes = [P(P(_CDense)), vp]
                 lib.cholmod_free_factor.argtypes = [P(vp), vp]
                 _cholmod_lib = lib
@@ -417,6 +430,62 @@ class _NoGilFactor:
         return out.reshape(b.shape)
 
 
+    def solve_rows(self, b):
+        """Right-hand sides as the rows of a C-ordered (k, n) array (= CHOLMOD's column-major n x k, read in
+        place) -> solutions (k, n), written by ``cholmod_solve2`` straight into the returned array; the solve's
+        workspace is kept per thread. No copies and no GIL for the whole solve."""
+        lib = _cholmod()
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        k = b.shape[0]
+        if b.ndim != 2 or b.shape[1] != self.n:
+            raise ValueError(f"right-hand sides must be (k, {self.n}), got {b.shape}")
+        out = np.empty_like(b)
+        B = _CDense(self.n, k, self.n * k, self.n, b.ctypes.data, None, _CHOLMOD_REAL, _CHOLMOD_DOUBLE)
+        X = _CDense(self.n, k, self.n * k, self.n, out.ctypes.data, None, _CHOLMOD_REAL, _CHOLMOD_DOUBLE)
+        Xp = ctypes.pointer(X)
+        c = _common()
+        ws = getattr(_cholmod_tls, "ws", None)
+        if ws is None:
+            ws = _cholmod_tls.ws = (ctypes.c_void_p(), ctypes.c_void_p())  # Y, E: CHOLMOD-owned, reused
+        ok = lib.cholmod_solve2(_CHOLMOD_A, self._L, ctypes.byref(B), None, ctypes.byref(Xp), None,
+                                ctypes.byref(ws[0]), ctypes.byref(ws[1]), c)
+        if not ok:
+            raise FactorizationError("CHOLMOD solve failed")
+        if ctypes.addressof(Xp.contents) != ctypes.addressof(X):  # pragma: no cover - CHOLMOD reallocated X
+            raise FactorizationError("CHOLMOD did not reuse the output array")
+        return out
+
+
+class _NoGilSparse:
+    """A sparse matrix for CHOLMOD's ``sdmult`` (Y = A X) through ctypes: GIL-free products with row blocks."""
+
+    def __init__(self, A):
+        A = sp.csc_matrix(A, dtype=np.float64, copy=True)
+        A.eliminate_zeros()
+        A.sort_indices()
+        self.n = A.shape[0]
+        self._keep = (np.ascontiguousarray(A.indptr, dtype=np.int32), np.ascontiguousarray(A.indices, dtype=np.int32),
+                      np.ascontiguousarray(A.data, dtype=np.float64))
+        p, i, x = self._keep
+        # stype = 0: both triangles stored (a plain loop over the columns)
+        self._A = _CSparse(A.shape[0], A.shape[1], x.size, p.ctypes.data, i.ctypes.data, None, x.ctypes.data, None,
+                           0, 0, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, 1, 1)
+        self.nnz = int(x.size)
+
+    def matmul_rows(self, X):
+        """Rows of a C-ordered (k, n) array -> (k, n) products A x_i."""
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        k = X.shape[0]
+        Y = np.empty_like(X)
+        dx = _CDense(self.n, k, self.n * k, self.n, X.ctypes.data, None, _CHOLMOD_REAL, _CHOLMOD_DOUBLE)
+        dy = _CDense(self.n, k, self.n * k, self.n, Y.ctypes.data, None, _CHOLMOD_REAL, _CHOLMOD_DOUBLE)
+        one, zero = (ctypes.c_double * 2)(1.0, 0.0), (ctypes.c_double * 2)(0.0, 0.0)
+        if not _cholmod().cholmod_sdmult(ctypes.byref(self._A), 0, one, zero, ctypes.byref(dx), ctypes.byref(dy),
+                                         _common()):
+            raise FactorizationError("CHOLMOD sparse-dense product failed")
+        return Y
+
+
 class NoGilSolver:
     """Drop-in for :class:`softjax.linalg.SparseSolver` whose factorizations solve without holding the GIL
     (CHOLMOD through ctypes); matrices that are not positive definite fall back to ``SparseSolver``."""
@@ -439,7 +508,9 @@ class NoGilSolver:
             f = _NoGilFactor(A)
         except FactorizationError:
             return self._fallback.factorize(A, positive_definite=positive_definite)
-        return Factorization(self.method, f.solve, f.n)
+        fac = Factorization(self.method, f.solve, f.n)
+        fac.solve_rows = f.solve_rows
+        return fac
 
 
 # ---------------------------------------------------------------------------------------------------- batched rollout
@@ -507,6 +578,51 @@ def _block_spmv(blocks, n):
 
 
 _SPMM_CHUNK = 8
+_RESYNC_STEPS = 64  # the batched Rayleigh step recomputes its carried products exactly every ~64 steps
+
+
+def _block_spmm(blocks, n):
+    """Y = A X for X (n, k) with the batch minor (no vmap), in chunks of ``_SPMM_CHUNK`` columns."""
+    perm, brow, bcol = blocks
+    nb = n // 3
+
+    def spmm(data, X):
+        A = data[perm].reshape(-1, 3, 3)
+        k = X.shape[1]
+
+        def chunk(Xc):
+            XJ = Xc.reshape(nb, 3, -1)[bcol]
+            Y = (A[:, :, 0, None] * XJ[:, None, 0, :] + A[:, :, 1, None] * XJ[:, None, 1, :]
+                 + A[:, :, 2, None] * XJ[:, None, 2, :])
+            return jax.ops.segment_sum(Y, brow, num_segments=nb, indices_are_sorted=True).reshape(n, -1)
+
+        if k <= _SPMM_CHUNK:
+            return chunk(X)
+        pad = -k % _SPMM_CHUNK
+        Xp = jnp.concatenate([X, jnp.zeros((n, pad), X.dtype)], axis=1) if pad else X
+        Xs = jnp.transpose(Xp.reshape(n, -1, _SPMM_CHUNK), (1, 0, 2))
+        return jnp.transpose(jax.lax.map(chunk, Xs), (1, 0, 2)).reshape(n, -1)[:, :k]
+
+    return spmm
+
+
+def _varying(x, axis_name):
+    """Mark x as varying over a shard_map axis (no-op where it already is)."""
+    try:
+        return jax.lax.pcast(x, axis_name, to="varying")
+    except (ValueError, TypeError):
+        return x
+
+
+def _mass_is_scalar_blocks(model, blocks) -> bool:
+    """Whether the consistent mass is M_s (x) I3 on the node blocks (true for the P1 tetrahedral mass)."""
+    try:
+        M = np.asarray(model.mass_values(1.0))[np.asarray(blocks[0])].reshape(-1, 3, 3)
+    except Exception:  # pragma: no cover - a model without mass_values
+        return False
+    diag = M[:, 0, 0]
+    off = M - diag[:, None, None] * np.eye(3)[None]
+    return bool(np.abs(off).max() <= 1e-14 * max(np.abs(diag).max(), 1e-300))
 
 
 def _fast_rollout_class():
@@ -519,10 +635,14 @@ def _fast_rollout_class():
             super().__init__(model, dt, integrator)
             self._fixed = None
             blocks = _block_structure(model.pattern) if fast else None
+            self._blocks = blocks
             self._block = _block_spmv(blocks, model.n) if blocks is not None else None
+            self._spmm_block = _block_spmm(blocks, model.n) if blocks is not None else None
+            self._mass_diagonal_blocks = blocks is not None and _mass_is_scalar_blocks(model, blocks)
             if self._block is not None:  # no gradients through snapshots: the block product also in the step
                 self.spmv_sym = self._block
             self.nogil = bool(fast and NoGilSolver.available())
+            self._host_mass = None
             if self.nogil:
                 self.registry._solver = NoGilSolver()
 
@@ -530,6 +650,130 @@ def _fast_rollout_class():
             if self._fixed is not None:
                 return self._fixed
             return super().linearization(params)
+
+        def batch_states(self, lin, params, Z, stride, axis_name=None):
+            """``states`` for a whole batch Z (B, T+1, m) at once, traced inside the sharded job: the state is
+            carried as (n, B) (batch minor: contiguous node rows for the block products, one multi-RHS solve per
+            step), and with Rayleigh damping D = aM + bK a step costs one mass product and one solve — the products
+            M v, K v, K d, M a, K a are carried along (K a from S a = rhs) and recomputed every 64 steps, as in
+            :class:`softjax.dynamics.LinearSimulator`. Returns {quantity: (B, T // stride, n)}."""
+            u_eq, K, M, H = lin
+            b0, b1, g0, g1 = self.coeffs
+            h = self.dt
+            cd, ck = g1 * h, b1 * h * h
+            al, be = params.alpha, params.beta
+            D = al * M + be * K
+            S = M + cd * D + ck * K
+            tokS = self._factorize(S)
+            U = jnp.transpose(Z - self.z0[None, None, :], (1, 0, 2))  # (T+1, B, m)
+            T = U.shape[0] - 1
+            if stride < 1 or T % stride:
+                raise SoftjaxError(f"stride {stride} must divide the number of steps {T}")
+            # state as (B, n) rows: CHOLMOD reads and writes them in place; the products see (n, B) columns
+            ms = self._mass_scalars(M) if self._mass_diagonal_blocks else None
+
+            def Kmul(X):
+                return self._spmm(K, X.T).T
+
+            def Mmul(X):
+                return (self._mass_spmm(ms, X.T) if ms is not None else self._spmm(M, X.T)).T
+
+            def solve(tok, b):
+                x = jax.pure_callback(self._host_solve_rows, jax.ShapeDtypeStruct(b.shape, b.dtype), tok, b)
+                return x if axis_name is None else _varying(x, axis_name)
+
+            host_mass = self._host_mass
+
+            def solve_and_mass(tok, b):  # (S^-1 b, M S^-1 b): one host call, GIL-free, no XLA work
+                if host_mass is None:
+                    x = solve(tok, b)
+                    return x, Mmul(x)
+                spec = jax.ShapeDtypeStruct(b.shape, b.dtype)
+                x, mx = jax.pure_callback(functools.partial(self._host_solve_rows_mass, host_mass), (spec, spec),
+                                          tok, b)
+                return (x, mx) if axis_name is None else (_varying(x, axis_name), _varying(mx, axis_name))
+
+            d0 = solve(self._factorize(K), U[0] @ H)
+            v0 = jnp.zeros_like(d0)
+            a0 = solve(self._factorize(M), U[0] @ H - Kmul(d0)) if (b0 or g0) else jnp.zeros_like(d0)
+
+            def exact(d, v, a):
+                return Mmul(v), Kmul(v), Kmul(d), Mmul(a), Kmul(a)
+
+            def step(carry, uk):
+                d, v, a, (Mv, Kv, Kd, Ma, Ka) = carry
+                vs = v + (g0 * h) * a
+                ds = d + h * v + (b0 * h * h) * a
+                Mvs = Mv + (g0 * h) * Ma
+                Kvs = Kv + (g0 * h) * Ka
+                Kds = Kd + h * Kv + (b0 * h * h) * Ka
+                rhs = uk @ H - al * Mvs - be * Kvs - Kds
+                a1, Ma1 = solve_and_mass(tokS, rhs)
+                Ka1 = (rhs - (1.0 + cd * al) * Ma1) / (cd * be + ck)
+                v1 = vs + (g1 * h) * a1
+                d1 = ds + (b1 * h * h) * a1
+                prods = (Mvs + (g1 * h) * Ma1, Kvs + (g1 * h) * Ka1, Kds + (b1 * h * h) * Ka1, Ma1, Ka1)
+                return (d1, v1, a1, prods), None
+
+            def block(carry, us):  # stride steps -> one snapshot
+                carry, _ = jax.lax.scan(step, carry, us)
+                d, v, a, _ = carry
+                return carry, {"acceleration": a, "velocity": v, "displacement": d}
+
+            def group(state, us):  # q blocks; the carried products recomputed exactly at the start
+                d, v, a = state
+                carry, snaps = jax.lax.scan(block, (d, v, a, exact(d, v, a)), us)
+                return carry[:3], snaps
+
+            def mark(x):  # inside shard_map the carry varies over the batch axis from the start
+                return x if axis_name is None else jax.tree.map(lambda y: _varying(y, axis_name), x)
+
+            nblk = T // stride
+            q = max(1, min(nblk, _RESYNC_STEPS // stride))  # blocks per group: ~64 steps between exact products
+            Ub = U[1:].reshape(nblk, stride, *U.shape[1:])
+            state, parts = mark((d0, v0, a0)), []
+            nfull = nblk // q
+            if nfull:
+                state, snaps = jax.lax.scan(group, state, Ub[: nfull * q].reshape(nfull, q, *Ub.shape[1:]))
+                parts.append({k: x.reshape(-1, *x.shape[2:]) for k, x in snaps.items()})
+            if nblk % q:
+                state, snaps = group(state, Ub[nfull * q:])
+                parts.append(snaps)
+            snaps = {k: jnp.concatenate([p_[k] for p_ in parts]) if len(parts) > 1 else parts[0][k]
+                     for k in parts[0]}
+            return {name: jnp.transpose(x, (1, 0, 2)) for name, x in snaps.items()}  # (S, B, n) -> (B, S, n)
+
+        def _host_solve_rows(self, tok, b):
+            """(B, n) right-hand sides (rows) of one factorization -> (B, n) solutions, on the host."""
+            with self.registry._lock:
+                f = self.registry._factor(int(np.asarray(tok)))
+            rows = getattr(f, "solve_rows", None)
+            b = np.asarray(b)
+            return rows(b) if rows is not None else np.ascontiguousarray(f.solve(b.T).T)
+
+        def _host_solve_rows_mass(self, mass, tok, b):
+            x = self._host_solve_rows(tok, b)
+            return x, mass.matmul_rows(x)
+
+        def set_host_mass(self, M_data):
+            """The mass values of the fixed linearization, for GIL-free host products next to the solves
+            (with the GIL-free solver only: then a device's whole step but a few fused vector updates is one
+            single-threaded host call, and forced host devices run side by side)."""
+            self._host_mass = _NoGilSparse(self.model.pattern.symmetric_csc(np.asarray(M_data))) if self.nogil \
+                else None
+
+        def _spmm(self, data, X):
+            return self._spmm_block(data, X)
+
+        def _mass_scalars(self, M):
+            perm = self._blocks[0]
+            return M[perm].reshape(-1, 3, 3)[:, 0, 0]
+
+        def _mass_spmm(self, ms, X):  # M = Ms (x) I3 on the node blocks: one scalar per block
+            _, brow, bcol = self._blocks
+            nb, k = X.shape[0] // 3, X.shape[1]
+            Y = ms[:, None] * X.reshape(nb, 3 * k)[bcol]
+            return jax.ops.segment_sum(Y, brow, num_segments=nb, indices_are_sorted=True).reshape(-1, k)
 
         def spmv(self, data, x):
             if self._block is None:
@@ -540,6 +784,8 @@ def _fast_rollout_class():
 
 
 _ROLLOUTS: dict = {}
+_RAYLEIGH_STEP = os.environ.get("SOFTJAX_SNAPSHOT_STEP", "rayleigh") != "generic"  # "generic": vmap of states
+_HOST_MASS = os.environ.get("SOFTJAX_SNAPSHOT_HOST_MASS", "1") != "0"  # "0": the mass product in XLA
 
 
 def _rollout_for(model, dt, integrator, params, fast):
@@ -589,6 +835,8 @@ class _LinearBatches:
 
         self.params = params
         self.ro, self.lin = _rollout_for(model, dt, integrator, params, fast)
+        if fast and _HOST_MASS:
+            self.ro.set_host_mass(self.lin[2])
         self.mesh = _local_mesh()
         ndev = self.mesh.size
         if batch_size is None:
@@ -610,7 +858,10 @@ class _LinearBatches:
         def body(lin, Z):
             ro._fixed = lin
             try:  # the uncompiled body: a compiled ``states`` would cache (and later leak) the traced ``lin``
-                out = jax.vmap(lambda z: ro._run(params, z, "equilibrium", stride))(Z)
+                if ro._spmm_block is not None and _RAYLEIGH_STEP:
+                    out = ro.batch_states(lin, params, Z, stride, axis_name="batch")
+                else:
+                    out = jax.vmap(lambda z: ro._run(params, z, "equilibrium", stride))(Z)
             finally:
                 ro._fixed = None
             return tuple(out[q] for q in quantities)

@@ -135,6 +135,16 @@ def test_nogil_cholmod_matches_sparse_solver(arm_model):
     assert sn.NoGilSolver().factorize(A).solve(b[:, 0]).shape == (arm_model.n,)
     f = sn.NoGilSolver().factorize(sp.csc_matrix(-A))  # not positive definite: falls back to LU
     np.testing.assert_allclose(-(A @ f.solve(b)), b, atol=1e-9 * np.abs(b).max())
+    # row blocks (k, n) in place through cholmod_solve2, and GIL-free sparse products (cholmod_sdmult)
+    rows = np.ascontiguousarray(b.T)
+    xr = sn.NoGilSolver().factorize(A).solve_rows(rows)
+    assert xr.shape == rows.shape and xr.flags.c_contiguous
+    np.testing.assert_allclose(xr, x.T, rtol=0, atol=1e-12 * np.abs(x).max())
+    Ah = sn._NoGilSparse(A)
+    assert Ah.nnz < A.nnz  # the mass's structural zeros dropped
+    np.testing.assert_allclose(Ah.matmul_rows(rows), (A @ b).T, rtol=1e-13, atol=1e-13 * np.abs(A @ b).max())
+    with pytest.raises(ValueError, match="right-hand sides"):
+        sn.NoGilSolver().factorize(A).solve_rows(rows[:, :-1])
 
 
 # ------------------------------------------------------------------ agreement with LinearRollout.states
@@ -173,6 +183,47 @@ def test_snapshots_equal_direct_linear_rollout(arm_model, arm_robot, tmp_path):
                                   quantities="displacement", stride=stride, progress=False, fast=False)
     r = np.asarray(ref["displacement"][1]).T
     assert np.abs(sn.load_snapshots(plain, "displacement") - r).max() <= 1e-9 * np.abs(r).max()
+
+
+def test_batched_rayleigh_step_over_resync_groups(arm_model, arm_robot, tmp_path):
+    """The batched snapshot step carries M v, K v, K d, M a, K a and recomputes them every ~64 steps: over
+    several groups and a remainder (130 steps, stride 5: 2 groups of 12 snapshots + 2) it equals the plain
+    ``LinearRollout.states``."""
+    names = arm_robot.actuator_names
+    dt, duration, stride = 0.01, 1.3, 5
+    scheds = [sn.schedule_set("shaking", names, amplitude=30e3, dt=dt, duration=duration)[3],
+              sn.schedule_set("random:1", names, amplitude=30e3, dt=dt, duration=duration, seed=5)[0]]
+    path = sn.generate_snapshots(arm_model, scheds, duration=duration, dt=dt, out=tmp_path / "s.h5",
+                                 quantities=("acceleration", "displacement"), stride=stride, progress=False)
+    ro = LinearRollout(arm_model, dt)
+    Z = np.stack([s.sample(np.arange(131) * dt) for _, s in scheds])
+    ref = jax.jit(jax.vmap(lambda z: ro.states(ro.default_params(), z, stride=stride)))(Z)
+    with sn.SnapshotFile(path) as f:
+        for j in range(2):
+            for name in ("acceleration", "displacement"):
+                r = np.asarray(ref[name][j]).T
+                assert r.shape == (arm_model.n, 26)
+                got = f.dataset(name)[:, f.columns(j)]
+                assert np.abs(got - r).max() <= 1e-9 * np.abs(r).max(), (j, name)
+
+
+def test_snapshot_step_variants_agree(arm_model, arm_robot, tmp_path, monkeypatch):
+    """The batched Rayleigh step with the host mass product (default), with the mass product in XLA, and the
+    vmap of the generic two-SpMV step give the same snapshots."""
+    sched = sn.schedule_set("random:2", arm_robot.actuator_names, amplitude=30e3, dt=0.01, duration=0.2, seed=1)
+    kw = dict(duration=0.2, dt=0.01, quantities="velocity", stride=2, progress=False)
+    out = {}
+    for name, rayleigh, host in (("default", True, True), ("xla-mass", True, False), ("generic", False, False)):
+        monkeypatch.setattr(sn, "_RAYLEIGH_STEP", rayleigh)
+        monkeypatch.setattr(sn, "_HOST_MASS", host)
+        sn._ROLLOUTS.clear()
+        out[name] = sn.load_snapshots(sn.generate_snapshots(arm_model, sched, out=tmp_path / f"{name}.h5", **kw),
+                                      "velocity")
+    sn._ROLLOUTS.clear()
+    scale = np.abs(out["generic"]).max()
+    assert scale > 0
+    for name in ("default", "xla-mass"):
+        assert np.abs(out[name] - out["generic"]).max() <= 1e-9 * scale, name
 
 
 def test_same_job_twice_in_one_process(arm_model, arm_robot, tmp_path):
