@@ -91,6 +91,29 @@ def run(devices, args, mode):
     return res
 
 
+def _dgemm_loop(_=None):
+    import numpy as np
+
+    a = np.random.default_rng(0).random((256, 256))
+    t = time.perf_counter()
+    for _ in range(1500):
+        a @ a
+    return time.perf_counter() - t
+
+
+def machine_two_way():
+    """Throughput of 2 concurrent processes of a fixed single-threaded dgemm loop over 1 process alone: what the
+    machine itself gives two-way parallel, compute-bound work (2.0 on two free physical cores)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        t1 = pool.map(_dgemm_loop, [0])[0]
+    with ctx.Pool(2) as pool:
+        t2 = max(pool.map(_dgemm_loop, [0, 1]))
+    return 2 * t1 / t2
+
+
 def ceiling(args):
     """Two independent one-device processes at once: the machine's own limit for two-way parallelism of this job
     (no sharding, no shared interpreter). Aggregate throughput over the window where both are in steady state."""
@@ -164,6 +187,8 @@ def main():
                   f"{window:.1f} s common window (each alone in its steady phase: "
                   f"{', '.join(f'{e:.0f}' for e in each)}) = {agg / res[1]['schedule_steps_per_s']:.2f}x one "
                   "device alone", flush=True)
+            print(f"machine: 2 processes of single-threaded dgemm at once = {machine_two_way():.2f}x one alone",
+                  flush=True)
 
 
 if __name__ == "__main__":

@@ -877,10 +877,17 @@ class _LinearBatches:
     def devices(self):
         return int(self.mesh.size)
 
-    def __call__(self, Z):
+    def submit(self, Z):
+        """Start a batch (asynchronous dispatch); :meth:`fetch` waits for it."""
         Zd = jax.device_put(np.asarray(Z, dtype=np.float64), self.sharding)
-        out = self._fn(self.lin, Zd) if self.fast else self._fn(Zd)
-        return [np.asarray(o) for o in out]
+        return self._fn(self.lin, Zd) if self.fast else self._fn(Zd)
+
+    @staticmethod
+    def fetch(handle):
+        return [np.asarray(o) for o in handle]
+
+    def __call__(self, Z):
+        return self.fetch(self.submit(Z))
 
 
 # ---------------------------------------------------------------------------------------------------- HDF5 file
@@ -1279,11 +1286,19 @@ def generate_snapshots(robot_or_model, schedules, *, duration: float, dt: float,
             writer.f.attrs["devices"] = runner.devices  # of the latest run (not part of the job's identity)
             log.info("linear snapshots: %d schedules to do, batches of %d on %d device(s)", len(todo), B,
                      runner.devices)
-            for b, chunk in enumerate(_batches(todo, B)):
+            def inputs(chunk):
                 Z = np.zeros((B, steps + 1, fem.m))
                 for r, j in enumerate(chunk):
                     Z[r] = local[j].sample(step_times)
-                outs = runner(Z)
+                return Z
+
+            chunks = list(_batches(todo, B))
+            pending = runner.submit(inputs(chunks[0]))
+            for b, chunk in enumerate(chunks):
+                outs = runner.fetch(pending)
+                # the next batch computes while this one is checked and written (nothing is written before
+                # its batch is complete: a kill loses at most the batches in flight)
+                pending = runner.submit(inputs(chunks[b + 1])) if b + 1 < len(chunks) else None
                 if not all(np.all(np.isfinite(o[: len(chunk)])) for o in outs):
                     raise SoftjaxError("linear rollout produced non-finite snapshots (unstable time step?)")
                 writer.write(chunk, {q: o[: len(chunk)] for q, o in zip(quantities, outs)})
