@@ -341,6 +341,12 @@ def _cholmod():
             try:
                 name = ctypes.util.find_library("cholmod") or "libcholmod.so"
                 lib = ctypes.CDLL(name)
+                ver = (ctypes.c_int * 3)()
+                lib.cholmod_version.argtypes = [ctypes.POINTER(ctypes.c_int)]
+                lib.cholmod_version(ver)
+                if not 3 <= ver[0] <= 5:  # the struct layouts below are those of CHOLMOD 3-5
+                    log.info("libcholmod %d.%d.%d: GIL-free solves disabled", *ver)
+                    return None
                 vp, P = ctypes.c_void_p, ctypes.POINTER
                 lib.cholmod_start.argtypes = [vp]
                 lib.cholmod_analyze.argtypes = [P(_CSparse), vp]
