@@ -106,6 +106,7 @@ def machine_two_way():
     machine itself gives two-way parallel, compute-bound work (2.0 on two free physical cores)."""
     import multiprocessing as mp
 
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"  # inherited by the spawned workers (threaded OpenBLAS: ~0.06x here)
     ctx = mp.get_context("spawn")
     with ctx.Pool(1) as pool:
         t1 = pool.map(_dgemm_loop, [0])[0]
