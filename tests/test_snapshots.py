@@ -140,7 +140,7 @@ def test_nogil_cholmod_matches_sparse_solver(arm_model):
     xr = sn.NoGilSolver().factorize(A).solve_rows(rows)
     assert xr.shape == rows.shape and xr.flags.c_contiguous
     np.testing.assert_allclose(xr, x.T, rtol=0, atol=1e-12 * np.abs(x).max())
-    Ah = sn._NoGilSparse(A)
+    Ah = sn.NoGilSparse(A)
     assert Ah.nnz < A.nnz  # the mass's structural zeros dropped
     np.testing.assert_allclose(Ah.matmul_rows(rows), (A @ b).T, rtol=1e-13, atol=1e-13 * np.abs(A @ b).max())
     with pytest.raises(ValueError, match="right-hand sides"):
