@@ -509,7 +509,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                             **{k: float(v) for k, v in phys_of(to_theta(theta)).items() if k in fit}})
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{value * L0:.4g} mm2", round=rnd)
+                bar.set_postfix(loss=f"{value * L0:.4g} mm2", round=rnd, refresh=False)
             save_checkpoint()
             if gn <= gtol * (1.0 + value) or small >= 2:
                 round_done = True

@@ -26,6 +26,7 @@ __all__ = ["NoGilSolver", "NoGilSparse"]
 
 log = logging.getLogger("softjax.cholmod_ctypes")
 
+
 class _CSparse(ctypes.Structure):
     _fields_ = [("nrow", ctypes.c_size_t), ("ncol", ctypes.c_size_t), ("nzmax", ctypes.c_size_t),
                 ("p", ctypes.c_void_p), ("i", ctypes.c_void_p), ("nz", ctypes.c_void_p), ("x", ctypes.c_void_p),

@@ -430,7 +430,7 @@ class NonlinearSimulator:
                 keep.append((times[k], u.copy(), v.copy()))
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(newton=it)
+                bar.set_postfix(newton=it, refresh=False)  # drawn with the next update (mininterval)
         if bar is not None:
             bar.close()
         return Trajectory(

@@ -444,11 +444,12 @@ def _fast_rollout_class():
             return super().linearization(params)
 
         def batch_states(self, lin, params, Z, stride, axis_name=None):
-            """``states`` for a whole batch Z (B, T+1, m) at once, traced inside the sharded job: the state is
-            carried as (n, B) (batch minor: contiguous node rows for the block products, one multi-RHS solve per
-            step), and with Rayleigh damping D = aM + bK a step costs one mass product and one solve — the products
-            M v, K v, K d, M a, K a are carried along (K a from S a = rhs) and recomputed every 64 steps, as in
-            :class:`softjax.dynamics.LinearSimulator`. Returns {quantity: (B, T // stride, n)}."""
+            """``states`` for a whole batch Z (B, T+1, m) at once, traced inside the sharded job (eq. 9 stepped,
+            eq. 13 snapshots): the state is carried as (B, n) rows (CHOLMOD's column-major n x B, solved in place;
+            the block products see the transpose), and with Rayleigh damping D = aM + bK a step costs one mass
+            product and one multi-RHS solve — the products M v, K v, K d, M a, K a are carried along (K a from
+            S a = rhs) and recomputed exactly every ~64 steps, as in :class:`softjax.dynamics.LinearSimulator`.
+            Returns {quantity: (B, T // stride, n)}."""
             u_eq, K, M, H = lin
             b0, b1, g0, g1 = self.coeffs
             h = self.dt
