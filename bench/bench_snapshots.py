@@ -1,7 +1,7 @@
 """Snapshot throughput (issue 3): linear model on arm_coarse, 1 vs 2 forced host devices, same batch.
 
     python bench/bench_snapshots.py [--schedules 96] [--batch 16] [--duration 0.5] [--dt 0.01] [--devices 1,2]
-                                    [--mode fast|generic|plain|all] [--repeat 1]
+                                    [--mode fast|generic|plain|all] [--repeat 1] [--ceiling]
 
 Each configuration runs in its own subprocess (``XLA_FLAGS=--xla_force_host_platform_device_count=D``) through
 ``softjax.snapshots.generate_snapshots`` (HDF5 writes included). Throughput is measured in steady state: from the
@@ -10,7 +10,10 @@ linearization, the batched Rayleigh step: one mass product + one multi-RHS GIL-f
 ``generic`` the same with ``vmap`` of the generic step (two block SpMVs D v, K d per step;
 ``SOFTJAX_SNAPSHOT_STEP=generic``), ``plain`` is ``LinearRollout.states`` as it is (the linearization recomputed in
 every call, scikit-sparse solves). The load average before each run is printed:
-another busy process on a 2-core machine caps any multi-device speed-up.
+another busy process on a 2-core machine caps any multi-device speed-up. ``--ceiling`` also runs two independent
+one-device processes of the default path at once (aggregate throughput over their common steady window: what
+the machine gives two-way parallel work of this kind, without a shared interpreter or XLA runtime) and a
+two-process single-threaded dgemm check.
 """
 
 from __future__ import annotations
