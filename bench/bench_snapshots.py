@@ -74,7 +74,8 @@ def worker(args):
     print("RESULT " + json.dumps(best), flush=True)
 
 
-def run(devices, args, mode):
+def _worker_command(devices, args, mode, repeat=None):
+    """(environment, command) of a worker subprocess with ``devices`` forced host devices."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
@@ -83,7 +84,12 @@ def run(devices, args, mode):
     env["SOFTJAX_SNAPSHOT_STEP"] = "generic" if mode == "generic" else "rayleigh"
     cmd = [sys.executable, __file__, "--_worker", "--schedules", str(args.schedules), "--batch", str(args.batch),
            "--duration", str(args.duration), "--dt", str(args.dt), "--stride", str(args.stride),
-           "--quantity", args.quantity, "--mode", mode, "--repeat", str(args.repeat)]
+           "--quantity", args.quantity, "--mode", mode, "--repeat", str(args.repeat if repeat is None else repeat)]
+    return env, cmd
+
+
+def run(devices, args, mode):
+    env, cmd = _worker_command(devices, args, mode)
     load = os.getloadavg()[0]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True)
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -121,14 +127,7 @@ def machine_two_way():
 def ceiling(args):
     """Two independent one-device processes at once: the machine's own limit for two-way parallelism of this job
     (no sharding, no shared interpreter). Aggregate throughput over the window where both are in steady state."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
-    env["XLA_FLAGS"] = " ".join(flags + ["--xla_force_host_platform_device_count=1"])
-    env.pop("PJRT_NPROC", None)
-    cmd = [sys.executable, __file__, "--_worker", "--schedules", str(args.schedules), "--batch", str(args.batch),
-           "--duration", str(args.duration), "--dt", str(args.dt), "--stride", str(args.stride),
-           "--quantity", args.quantity, "--mode", "fast", "--repeat", "1"]
+    env, cmd = _worker_command(1, args, "fast", repeat=1)
     procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for _ in range(2)]
     res = []
@@ -141,8 +140,9 @@ def ceiling(args):
     lo = max(r["flush_times"][0] for r in res)
     hi = min(r["flush_times"][-1] for r in res)
     steps = int(round(args.duration / args.dt))
-    if hi <= lo:
-        raise SystemExit("the two processes' steady phases did not overlap: use more --schedules")
+    if hi - lo < 2.0:  # a few batches in the window: the count's granularity dominates
+        raise SystemExit(f"the two processes' steady phases overlap for {max(hi - lo, 0):.1f} s only (< 2 s): "
+                         "use more --schedules (192 gives ~7-10 s here)")
     # batches flushed inside the common window (a batch counts for the interval that ends at its flush)
     n = sum(sum(1 for t in r["flush_times"][1:] if lo < t <= hi) for r in res)
     agg = n * args.batch * steps / (hi - lo)

@@ -14,7 +14,7 @@ receives the whole batch and does one multi-right-hand-side solve.
 
 Backward pass of the marker rollout (``adjoint=``): "stored" (default) — a hand-written reverse sweep
 (:func:`_linear_adjoint_core`) that keeps only the accelerations (memory T n: 144 MB for 500 steps on arm_paper)
-and rebuilds the other states exactly without solves: one solve, two SpMVs and two rank-1 pattern updates per
+and rebuilds the other states exactly without solves: one solve, two SpMVs and one rank-1 pattern update per
 step; "checkpointed" — JAX autodiff of the scan in ``jax.checkpoint``-ed chunks of ``checkpoint`` steps (memory
 O((T/c + c) n), one extra forward solve per step).
 """
@@ -110,10 +110,13 @@ class FactorRegistry:
             self._factor(tok)
         return np.int32(tok)
 
-    def solve(self, tok, b):
+    def factor(self, tok):
+        """The factorization behind a token (recomputed if it was evicted)."""
         with self._lock:
-            f = self._factor(int(tok))
-        return f.solve(b)
+            return self._factor(int(tok))
+
+    def solve(self, tok, b):
+        return self.factor(tok).solve(b)
 
 
 def _make_solver(registry: FactorRegistry, n: int, rows, cols):
@@ -353,14 +356,16 @@ class LinearRollout:
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
         return _settled(self._run_jit(p, jnp.asarray(Z), initial, int(stride)), p, Z)
 
-    def _run(self, params, Z, initial, stride):
+    def _run(self, params, Z, initial, stride, lin=None):
+        """The rollout; ``lin`` = (u_eq, K, M, H) when the linearization is already known (snapshot jobs fix it
+        once per job), else it is computed from ``params`` (differentiably)."""
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
         Z = jnp.asarray(Z, dtype=jnp.float64)
         if Z.ndim != 2 or Z.shape[1] != self.model.m:
             raise SoftjaxError(f"Z must have shape (steps + 1, {self.model.m}), got {Z.shape}")
         b0, b1, g0, g1 = self.coeffs
         h = self.dt
-        u_eq, K, M, H = self.linearization(p)
+        u_eq, K, M, H = self.linearization(p) if lin is None else lin
         D = p.alpha * M + p.beta * K
         S = M + (g1 * h) * D + (b1 * h * h) * K
         tokS = self._factorize(S)

@@ -328,53 +328,11 @@ def _block_structure(pattern):
             jnp.asarray(blocks % nb, dtype=jnp.int32))
 
 
-def _block_spmv(blocks, n):
-    """y = A x for CSR values ``data`` of a 3x3-block pattern, with a batching rule that multiplies all vectors of
-    a ``jax.vmap`` batch at once with the batch as the minor axis: (n/3, 3, B) gathers and scatters of contiguous
-    rows, ~6x faster than the CSR ``segment_sum`` under vmap on the arm (B = 8) and free of tiny batched dots."""
-    from jax import custom_batching
-
-    perm, brow, bcol = blocks
-    nb = n // 3
-
-    def spmm(data, X):  # X (n, k) -> A X (n, k)
-        A = data[perm].reshape(-1, 3, 3)
-        k = X.shape[1]
-        XJ = X.reshape(nb, 3, k)[bcol]
-        Y = (A[:, :, 0, None] * XJ[:, None, 0, :] + A[:, :, 1, None] * XJ[:, None, 1, :]
-             + A[:, :, 2, None] * XJ[:, None, 2, :])
-        return jax.ops.segment_sum(Y, brow, num_segments=nb, indices_are_sorted=True).reshape(n, k)
-
-    @custom_batching.custom_vmap
-    def spmv(data, x):
-        return spmm(data, x[:, None])[:, 0]
-
-    @spmv.def_vmap
-    def _batched(axis_size, in_batched, data, x):
-        data_b, x_b = in_batched
-        if data_b:  # a batch of matrices: one at a time
-            xs = x if x_b else jnp.broadcast_to(x, (axis_size,) + x.shape)
-            return jax.lax.map(lambda dx: spmm(dx[0], dx[1][:, None])[:, 0], (data, xs)), True
-        if not x_b:
-            return spmm(data, x[:, None])[:, 0], False
-        k = x.shape[0]
-        if k <= _SPMM_CHUNK:
-            return spmm(data, x.T).T, True
-        # XLA:CPU's gathers/scatters slow down ~3x per vector past ~12 vectors: loop over chunks of 8
-        pad = -k % _SPMM_CHUNK
-        xs = jnp.concatenate([x, jnp.zeros((pad, n), x.dtype)]) if pad else x
-        ys = jax.lax.map(lambda xc: spmm(data, xc.T).T, xs.reshape(-1, _SPMM_CHUNK, n))
-        return ys.reshape(-1, n)[:k], True
-
-    return spmv
-
-
-_SPMM_CHUNK = 8
-_RESYNC_STEPS = 64  # the batched Rayleigh step recomputes its carried products exactly every ~64 steps
-
-
 def _block_spmm(blocks, n):
-    """Y = A X for X (n, k) with the batch minor (no vmap), in chunks of ``_SPMM_CHUNK`` columns."""
+    """Y = A X for CSR values ``data`` of a 3x3-block pattern and X (n, k), the batch as the minor axis:
+    (n/3, 3, k) gathers and scatters of contiguous rows, ~6x faster than the CSR ``segment_sum`` under vmap on the
+    arm (k = 8) and free of tiny batched dots. XLA:CPU's gathers/scatters slow down ~3x per vector past ~12
+    vectors, so wider X goes in chunks of ``_SPMM_CHUNK`` columns."""
     perm, brow, bcol = blocks
     nb = n // 3
 
@@ -396,6 +354,33 @@ def _block_spmm(blocks, n):
         return jnp.transpose(jax.lax.map(chunk, Xs), (1, 0, 2)).reshape(n, -1)[:, :k]
 
     return spmm
+
+
+def _block_spmv(blocks, n):
+    """y = A x with :func:`_block_spmm` and a ``jax.vmap`` rule that multiplies all vectors of the batch at once."""
+    from jax import custom_batching
+
+    spmm = _block_spmm(blocks, n)
+
+    @custom_batching.custom_vmap
+    def spmv(data, x):
+        return spmm(data, x[:, None])[:, 0]
+
+    @spmv.def_vmap
+    def _batched(axis_size, in_batched, data, x):
+        data_b, x_b = in_batched
+        if data_b:  # a batch of matrices: one at a time
+            xs = x if x_b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+            return jax.lax.map(lambda dx: spmm(dx[0], dx[1][:, None])[:, 0], (data, xs)), True
+        if not x_b:
+            return spmm(data, x[:, None])[:, 0], False
+        return spmm(data, x.T).T, True
+
+    return spmv
+
+
+_SPMM_CHUNK = 8
+_RESYNC_STEPS = 64  # the batched Rayleigh step recomputes its carried products exactly every ~64 steps
 
 
 def _varying(x, axis_name):
@@ -425,7 +410,6 @@ def _fast_rollout_class():
 
         def __init__(self, model, dt, integrator="trapezoidal", *, fast=True):
             super().__init__(model, dt, integrator)
-            self._fixed = None
             blocks = _block_structure(model.pattern) if fast else None
             self._blocks = blocks
             self._block = _block_spmv(blocks, model.n) if blocks is not None else None
@@ -437,11 +421,6 @@ def _fast_rollout_class():
             self._host_mass = None
             if self.nogil:
                 self.registry._solver = NoGilSolver()
-
-        def linearization(self, params):
-            if self._fixed is not None:
-                return self._fixed
-            return super().linearization(params)
 
         def batch_states(self, lin, params, Z, stride, axis_name=None):
             """``states`` for a whole batch Z (B, T+1, m) at once, traced inside the sharded job (eq. 9 stepped,
@@ -538,8 +517,7 @@ def _fast_rollout_class():
 
         def _host_solve_rows(self, tok, b):
             """(B, n) right-hand sides (rows) of one factorization -> (B, n) solutions, on the host."""
-            with self.registry._lock:
-                f = self.registry._factor(int(np.asarray(tok)))
+            f = self.registry.factor(int(np.asarray(tok)))
             rows = getattr(f, "solve_rows", None)
             b = np.asarray(b)
             return rows(b) if rows is not None else np.ascontiguousarray(f.solve(b.T).T)
@@ -649,14 +627,11 @@ class _LinearBatches:
         ro = self.ro
 
         def body(lin, Z):
-            ro._fixed = lin
-            try:  # the uncompiled body: a compiled ``states`` would cache (and later leak) the traced ``lin``
-                if ro._spmm_block is not None and _RAYLEIGH_STEP:
-                    out = ro.batch_states(lin, params, Z, stride, axis_name="batch")
-                else:
-                    out = jax.vmap(lambda z: ro._run(params, z, "equilibrium", stride))(Z)
-            finally:
-                ro._fixed = None
+            # the job's fixed linearization is an argument of the traced body, passed down explicitly
+            if ro._spmm_block is not None and _RAYLEIGH_STEP:
+                out = ro.batch_states(lin, params, Z, stride, axis_name="batch")
+            else:
+                out = jax.vmap(lambda z: ro._run(params, z, "equilibrium", stride, lin))(Z)
             return tuple(out[q] for q in quantities)
 
         if fast:

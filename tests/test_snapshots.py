@@ -212,18 +212,26 @@ def test_snapshot_step_variants_agree(arm_model, arm_robot, tmp_path, monkeypatc
     vmap of the generic two-SpMV step give the same snapshots."""
     sched = sn.schedule_set("random:2", arm_robot.actuator_names, amplitude=30e3, dt=0.01, duration=0.2, seed=1)
     kw = dict(duration=0.2, dt=0.01, quantities="velocity", stride=2, progress=False)
-    out = {}
+    out, calls = {}, []
+    monkeypatch.setattr(sn.NoGilSparse, "matmul_rows",
+                        lambda self, X, _f=sn.NoGilSparse.matmul_rows: calls.append(1) or _f(self, X))
+    used = {}
     for name, rayleigh, host in (("default", True, True), ("xla-mass", True, False), ("generic", False, False)):
         monkeypatch.setattr(sn, "_RAYLEIGH_STEP", rayleigh)
         monkeypatch.setattr(sn, "_HOST_MASS", host)
         sn._ROLLOUTS.clear()
+        calls.clear()
         out[name] = sn.load_snapshots(sn.generate_snapshots(arm_model, sched, out=tmp_path / f"{name}.h5", **kw),
                                       "velocity")
+        used[name] = len(calls)
     sn._ROLLOUTS.clear()
+    if sn.NoGilSolver.available():  # the host mass product ran in the default path only
+        assert used["default"] >= 20 and used["xla-mass"] == 0 and used["generic"] == 0, used
     scale = np.abs(out["generic"]).max()
     assert scale > 0
     for name in ("default", "xla-mass"):
         assert np.abs(out[name] - out["generic"]).max() <= 1e-9 * scale, name
+        assert not np.array_equal(out[name], out["generic"]), name  # really another code path (summation order)
 
 
 def test_same_job_twice_in_one_process(arm_model, arm_robot, tmp_path):
