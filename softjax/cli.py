@@ -203,7 +203,7 @@ def cmd_mesh(args):
     out = Path(args.out)
     summary = meshing.generate_arm_mesh(out, preset=args.preset, size=args.size)
     toml = out.with_suffix(".toml")
-    meshing.write_robot_toml(toml, out.name)
+    meshing.write_robot_toml(toml, out.name, preset=args.preset)
     print(json.dumps({k: v for k, v in summary.items()}, default=float, indent=1))
     print(f"wrote {out} and {toml}", file=sys.stderr)
     return 0
@@ -342,7 +342,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rate-fraction", type=float, default=0.5,
                    help="certified full-order decay rate as a fraction of the open-loop energy bound")
     s.add_argument("--input-weight", type=float, default=100.0, help="LQR weight on (pressure / max_pressure)^2")
-    s.add_argument("--position-scale", type=float, default=1e-3, help="LQR marker position scale in m")
+    s.add_argument("--position-scale", type=float, default=None,
+                   help="LQR marker position scale in m (default: a quarter of one cavity's static tip reach)")
     s.add_argument("--noise", type=float, default=1e-4, help="marker noise level for the observer, m")
     s.add_argument("--json", action="store_true")
     s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
@@ -355,9 +356,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plant", default="linear", choices=["linear", "nonlinear"])
     s.add_argument("--duration", type=float, default=None, help="s (default 8 for poses, 3 periods for circle)")
     s.add_argument("--dt", type=float, default=None, help="plant time step in s (default: control period)")
-    s.add_argument("--target", default=None, help="curled tip target x,y,z in m (default: inverse statics of "
-                   "half the lateral reach)")
-    s.add_argument("--radius", type=float, default=None, help="circle radius in m")
+    s.add_argument("--target", default=None, help="curled tip target x,y,z in m, reached by inverse statics "
+                   "(default: the curled pose, the six cavities of two neighbouring columns at max_pressure)")
+    s.add_argument("--radius", type=float, default=None, help="circle radius in m (default: a quarter of the "
+                   "curled pose's reach)")
+    s.add_argument("--center-offset", type=float, default=None,
+                   help="distance (m) of the circle's centre from the rest tip, towards the curled side "
+                        "(default: 1.25 x radius)")
+    s.add_argument("--valve-time-constant", type=float, default=0.0,
+                   help="first-order lag (s) of the applied pressures behind the commanded ones (0: ideal valves)")
     s.add_argument("--period", type=float, default=4.0, help="circle period in s")
     s.add_argument("--noise", type=float, default=0.0, help="marker noise (std, m) seen by the controller")
     s.add_argument("--plot", default=None, help="write a figure (PNG)")
@@ -534,7 +541,8 @@ def cmd_experiment(args):
     res = run_experiment(lin, ctrl, args.task, args.plant, model=model,
                          material=Material(robot.young_modulus, robot.poisson_ratio, robot.density),
                          dt=args.dt, duration=args.duration, target=target, radius=args.radius,
-                         period=args.period, noise=args.noise, progress=not args.json)
+                         center_offset=args.center_offset, period=args.period, noise=args.noise,
+                         valve_time_constant=args.valve_time_constant, progress=not args.json)
     if args.plot:
         plot_experiment(res, args.plot)
     if args.json:

@@ -519,12 +519,15 @@ def load_controller(path) -> Controller:
 
 
 def synthesize(lin, rom, *, dt: float = 0.01, e: float | None = None, rate_fraction: float = 0.5,
-               z_max=None, position_scale: float = 1e-3, input_weight: float = 100.0, noise: float = 1e-4,
+               z_max=None, position_scale: float | None = None, input_weight: float = 100.0, noise: float = 1e-4,
                rho: float | None = None, solver: str = "auto", verbose: bool = True) -> Controller:
     """Certified reduced feedback L, observer F and the discrete controller (module docstring).
 
     ``rate_fraction``: certified decay rate as a fraction of the open-loop bound g_ol (0 < f < 1).
-    ``z_max``: pressure limits (Pa) for saturation and the LQR input scale (default: 40 kPa)."""
+    ``z_max``: pressure limits (Pa) for saturation and the LQR input scale (default: 40 kPa).
+    ``position_scale`` (m): the LQR's marker-error scale (Bryson), default a quarter of the largest static tip
+    motion one cavity gives at its z_max on this linearization (1 cm on the shipped arm), so the weights follow
+    the robot's workspace rather than a fixed length."""
     t_all = time.perf_counter()
     if rom.projection != "galerkin":
         raise ControlError("the certificate uses x_r = blkdiag(M T, M T)^T x: reduce with projection='galerkin'")
@@ -536,6 +539,15 @@ def synthesize(lin, rom, *, dt: float = 0.01, e: float | None = None, rate_fract
         raise ControlError(f"rate_fraction must be in (0, 1), got {rate_fraction}")
     z_max = np.full(m, 40e3) if z_max is None else np.broadcast_to(np.asarray(z_max, dtype=np.float64), (m,))
     info = {}
+    if position_scale is None:
+        from .experiments import _static_gain, _tip_index
+
+        i = _tip_index(list(lin.marker_names))
+        G = _static_gain(lin)[3 * i:3 * i + 3] * z_max[None, :]
+        position_scale = 0.25 * float(np.linalg.norm(G, axis=0).max())
+    if not position_scale > 0:
+        raise ControlError(f"position_scale must be > 0 m, got {position_scale}")
+    info["position_scale_m"] = float(position_scale)
     t0 = time.perf_counter()
     if e is None:
         from .modes import lowest_modes

@@ -12,7 +12,10 @@ Both use the same one-step family on the second-order form M a + D v + f(d) = H^
 Damping is Rayleigh, D = alpha M + beta K0 with K0 = K(q0) at the reference equilibrium (the choice of the paper's
 linearization, eq. 5, and of the contract). The nonlinear solver is a modified Newton method on a1 with the
 iteration matrix S = M + g1 h D + b1 h^2 K factorized at q0 and refactorized at the current state only when
-convergence slows; convergence is checked every step, failure raises :class:`ConvergenceError` naming the time.
+convergence slows; convergence is checked every step. A step that fails (an inverted element, no convergence) is
+retried with S refactorized at the step's start, then as 1, 2, 4, 8, 16 backward-Euler substeps (the pressures
+held; L-stable and independent of the huge acceleration right after a sudden release of ballooned cavities); if that fails too, :class:`ConvergenceError`
+names the time and the pressure.
 Step convergence: ||R|| <= rtol * max(||f_g||, ||M a + D v||, ||F_int - H^T z||) with rtol = 1e-5, or the last
 displacement correction max|du| <= utol (default 1e-6 of the bounding-box diagonal, 3.5e-7 m
 on the arm) from a residual already within 1e3 rtol (then no further
@@ -324,8 +327,100 @@ class NonlinearSimulator:
 
     def _refactor(self, u, z):
         K = self.model.pattern.symmetric_csc(self.model.tangent_values(jnp.asarray(u), self.material, jnp.asarray(z)))
+        self._K_last = K
         S = self._Mg.tocsc() + self._c_k * K
         self.S = self._solver.factorize(S)
+
+    def _matrices(self, h, coeffs):
+        """(Mg, S) for step size h: Mg = M + g1 h D, S = Mg + b1 h^2 K (K of the last refactorization)."""
+        b0, b1, g0, g1 = coeffs
+        Mg = (self.M + (g1 * h) * self.D).tocsr()
+        K = getattr(self, "_K_last", None)
+        K = self.K0 if K is None else K
+        return Mg, self._solver.factorize((Mg + (b1 * h * h) * K).tocsc())
+
+    def _step(self, u, v, a, z1, h, since_refac, *, allow_refresh=True, mats=None, coeffs=None):
+        """One modified-Newton step of size h. Returns (ok, iterations, refreshed, (u1, v1, a1), cause, refacs)."""
+        model = self.model
+        b0, b1, g0, g1 = self.coeffs if coeffs is None else coeffs
+        Mg, S = (self._Mg, self.S) if mats is None else mats
+        vs = v + (g0 * h) * a
+        us = u + h * v + (b0 * h * h) * a
+        # displacement predictor u1 = u0 + h v0 (a1 = -b0/b1 a0): safe after sudden pressure changes, and it
+        # follows the step-to-step sign flip of stiff modes' accelerations under the trapezoidal rule
+        a1 = -(b0 / b1) * a
+        converged, last, refreshed, refacs = False, np.inf, False, 0
+        da = None
+        Dvs = self.D @ vs
+        rn, scale, it = np.inf, 1.0, 0
+        for it in range(1, self.max_iter + 1):
+            v1 = vs + (g1 * h) * a1
+            u1 = us + (b1 * h * h) * a1
+            r_static, ok = self._residual_ok(u1, z1)
+            cut = 0
+            while da is not None and cut < 8 and not ok:
+                da = 0.5 * da  # the full correction inverted an element: take half of it
+                a1 = a1 - da
+                v1 = vs + (g1 * h) * a1
+                u1 = us + (b1 * h * h) * a1
+                r_static, ok = self._residual_ok(u1, z1)
+                cut += 1
+            R = Mg @ a1 + Dvs + r_static
+            rn = float(np.linalg.norm(R))
+            if self.residual_log is not None:
+                self.residual_log.append((self._k, it, rn))
+            # force scale: weight, inertia + damping forces, elastic + pressure forces
+            scale = max(self.f_scale, float(np.linalg.norm(R - r_static)), float(np.linalg.norm(r_static - self._fg)))
+            if not (ok and np.isfinite(rn)):
+                break  # inverted element (even after halving the correction) or non-finite residual
+            if rn <= self.rtol * scale or (rn <= 1e3 * self.rtol * scale and rn > 0.5 * last):
+                converged = True  # converged, or stalled at the round-off floor just above rtol
+                break
+            # a refactorization costs ~30 modified-Newton iterations: only when contraction is poor
+            if allow_refresh and mats is None and it > 1 and (rn > 0.7 * last or it >= 10) and not refreshed:
+                self._refactor(u1, z1)  # slow contraction: refresh the iteration matrix here
+                Mg, S = self._Mg, self.S
+                refacs += 1
+                refreshed = True
+            last = rn
+            da = -S.solve(R)
+            a1 = a1 + da
+            if (b1 * h * h) * float(np.max(np.abs(da))) <= self.utol and rn <= 1e3 * self.rtol * scale:
+                # the displacement correction is below utol: accept the corrected state without another
+                # residual evaluation (the residual it came from was already within 1e3 rtol)
+                v1 = vs + (g1 * h) * a1
+                u1 = us + (b1 * h * h) * a1
+                converged = True
+                break
+        cause = ""
+        if not converged:
+            jmin = float(np.min(np.asarray(model.element_jacobians(jnp.asarray(us + (b1 * h * h) * a1)))))
+            cause = "element inversion (J <= 0)" if not (jmin > 0) else (
+                "non-finite residual" if not np.isfinite(rn) else f"residual {rn / scale:.2e} after {it} iterations")
+        return converged, it, refreshed, (u1, v1, a1), cause, refacs
+
+    def _substeps_run(self, u, v, a, z1, h, n_sub):
+        """The step h as n_sub backward-Euler substeps (iteration matrix for h / n_sub refactorized at each
+        substep's start). Backward Euler does not use the acceleration at the step's start (b0 = g0 = 0), which
+        is huge right after a sudden pressure change, and is L-stable; it satisfies the equation of motion at the
+        step's end like the trapezoidal rule, so the trapezoidal steps continue from its state. Used only to get
+        past a step the trapezoidal rule could not take (one O(h^2) local error)."""
+        hs = h / n_sub
+        its, refacs = 0, 0
+        self._substeps += 1
+        be = INTEGRATORS["backward-euler"]
+        for _ in range(n_sub):
+            K = self.model.pattern.symmetric_csc(self.model.tangent_values(jnp.asarray(u), self.material,
+                                                                           jnp.asarray(z1)))
+            self._K_last = K
+            mats = self._matrices(hs, be)
+            refacs += 1
+            ok, it, _, (u, v, a), cause, _ = self._step(u, v, a, z1, hs, 0, allow_refresh=False, mats=mats,
+                                                        coeffs=be)
+            its += it
+            if not ok:
+                return False, its, refacs, (u, v, a), cause + f" (in {n_sub} substeps)"
+        return True, its, refacs, (u, v, a), ""
 
     def run(self, schedule: PressureSchedule, duration: float, *, initial="equilibrium", u0=None, v0=None,
             stride: int | None = None, progress: bool = False, feedback=None) -> Trajectory:
@@ -357,66 +452,41 @@ class NonlinearSimulator:
         iters = np.zeros(nsteps + 1, dtype=np.int32)
         keep, refac, since_refac = [], 0, 0
         bar = _progress(nsteps, progress, "nonlinear")
+        self._substeps = 0
         for k in range(1, nsteps + 1):
             if feedback is not None:
                 Z[k] = np.asarray(feedback(times[k - 1], Y[k - 1]), dtype=np.float64)
             z1 = Z[k]
-            vs = v + (g0 * h) * a
-            us = u + h * v + (b0 * h * h) * a
-            # displacement predictor u1 = u0 + h v0 (a1 = -b0/b1 a0): safe after sudden pressure changes
-            a1 = -(b0 / b1) * a
-            converged, last, refreshed = False, np.inf, False
-            da = None
-            Dvs = self.D @ vs
-            for it in range(1, self.max_iter + 1):
-                v1 = vs + (g1 * h) * a1
-                u1 = us + (b1 * h * h) * a1
-                r_static, ok = self._residual_ok(u1, z1)
-                cut = 0
-                while da is not None and cut < 8 and not ok:
-                    da = 0.5 * da  # the full correction inverted an element: take half of it
-                    a1 = a1 - da
-                    v1 = vs + (g1 * h) * a1
-                    u1 = us + (b1 * h * h) * a1
-                    r_static, ok = self._residual_ok(u1, z1)
-                    cut += 1
-                R = self._Mg @ a1 + Dvs + r_static
-                rn = float(np.linalg.norm(R))
-                if self.residual_log is not None:
-                    self.residual_log.append((k, it, rn))
-                # force scale: weight, inertia + damping forces, elastic + pressure forces
-                scale = max(self.f_scale, float(np.linalg.norm(R - r_static)), float(np.linalg.norm(r_static - self._fg)))
-                if not (ok and np.isfinite(rn)):
-                    break  # inverted element (even after halving the correction) or non-finite residual
-                if rn <= self.rtol * scale or (rn <= 1e3 * self.rtol * scale and rn > 0.5 * last):
-                    converged = True  # converged, or stalled at the round-off floor just above rtol
-                    break
-                # a refactorization costs ~30 modified-Newton iterations: only when contraction is poor
-                if it > 1 and (rn > 0.7 * last or it >= 10) and not refreshed:
-                    self._refactor(u1, z1)  # slow contraction: refresh the iteration matrix here
-                    refac += 1
-                    refreshed = True
-                    since_refac = 0
-                last = rn
-                da = -self.S.solve(R)
-                a1 = a1 + da
-                if (b1 * h * h) * float(np.max(np.abs(da))) <= self.utol and rn <= 1e3 * self.rtol * scale:
-                    # the displacement correction is below utol: accept the corrected state without another
-                    # residual evaluation (the residual it came from was already within 1e3 rtol)
-                    v1 = vs + (g1 * h) * a1
-                    u1 = us + (b1 * h * h) * a1
-                    converged = True
-                    break
+            self._k = k
+            ok, it, refreshed, (u1, v1, a1), cause, r_refac = self._step(u, v, a, z1, h, since_refac)
+            refac += r_refac
+            if r_refac:
+                since_refac = 0
+            if not ok:
+                # retry: the iteration matrix at the current state, then 1, 2, 4, ... 16 backward-Euler substeps
+                self._refactor(u, z1)
+                refac += 1
+                since_refac = 0
+                ok, it2, refreshed, (u1, v1, a1), cause, r2 = self._step(u, v, a, z1, h, 0, allow_refresh=False)
+                it += it2
+                refac += r2
+                n_sub = 1
+                while not ok and n_sub <= 16:
+                    ok, it2, r2, (u1, v1, a1), cause = self._substeps_run(u, v, a, z1, h, n_sub)
+                    it += it2
+                    refac += r2
+                    n_sub *= 2
+                refreshed = True
+                if not ok:
+                    partial = Trajectory(times[:k], Y[:k], list(model.marker_names), "nonlinear", self.integrator,
+                                         h, newton_iterations=iters[:k], refactorizations=refac)
+                    err = ElementInversionError if "inversion" in cause else ConvergenceError
+                    raise err(f"nonlinear step did not converge at t = {times[k]:.6g} s: {cause} (dt = {h:g} s, "
+                              f"also with the tangent refreshed and backward-Euler substeps; max pressure {z1.max() / 1e3:.4g} "
+                              f"kPa: a load beyond the model's limit?)", partial)
+                self._refactor(u1, z1)  # the original step size again from here on
+                refac += 1
             iters[k] = it
-            if not converged:
-                jmin = float(np.min(np.asarray(model.element_jacobians(jnp.asarray(us + (b1 * h * h) * a1)))))
-                cause = "element inversion (J <= 0)" if not (jmin > 0) else (
-                    "non-finite residual" if not np.isfinite(rn) else f"residual {rn / scale:.2e} after {it} iterations")
-                partial = Trajectory(times[:k], Y[:k], list(model.marker_names), "nonlinear", self.integrator, h,
-                                     newton_iterations=iters[:k], refactorizations=refac)
-                err = ElementInversionError if "inversion" in cause else ConvergenceError
-                raise err(f"nonlinear step did not converge at t = {times[k]:.6g} s: {cause} "
-                          f"(dt = {h:g} s; try a smaller dt)", partial)
             u, v, a = u1, v1, a1
             since_refac += 1
             if it >= self._refac_iters and since_refac >= self._refac_gap and not refreshed:

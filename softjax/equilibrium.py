@@ -68,9 +68,12 @@ def _newton(model, solver, material, z, g, u, *, rtol, max_iter, stats, history,
         return u, False, 0, np.inf, None, "non-finite residual at the start of the load step"
     energy = float(model.energy(u, material, zj, gj))
     factor = None
+    rn_start = rn
     for it in range(1, max_iter + 1):
         if rn <= rtol * f_ref:
             return u, True, it - 1, rn / f_ref, factor, ""
+        if it > 10 and rn > rn_start:
+            return u, False, it - 1, rn / f_ref, factor, "Newton diverging (residual above its start after 10 iterations)"
         A = model.pattern.symmetric_csc(model.tangent_values(u, material, zj))
         du = None
         try:
@@ -138,7 +141,7 @@ def solve_equilibrium(
     u0=None,
     rtol: float = 1e-10,
     max_iter: int = 25,
-    min_load_increment: float = 1.0 / 1024,
+    min_load_increment: float = 1.0 / 256,
     solver: str | SparseSolver = "auto",
     raise_on_failure: bool = True,
 ) -> EquilibriumResult:
@@ -166,6 +169,7 @@ def solve_equilibrium(
         return EquilibriumResult(zero, True, 0, 0.0, 1.0, 0, stats, time.perf_counter() - t0, None, history)
 
     total_it = 0
+    inc = 1.0
     if u0 is not None:
         u, conv, it, res, fac, why = _newton(
             model, solver, material, z, g, u0, rtol=rtol, max_iter=max_iter, stats=stats, history=history, lam=1.0
@@ -173,36 +177,62 @@ def solve_equilibrium(
         total_it += it
         if conv:
             return EquilibriumResult(np.asarray(u), True, total_it, res, 1.0, 1, stats, time.perf_counter() - t0, fac, history)
+        inc = 0.5  # the full load was just tried: continue from rest with half of it
 
-    lam, inc, steps = 0.0, 1.0, 0
+    lam, steps = 0.0, 0
     u = jnp.zeros(model.n)
     fac, res, why = None, np.inf, ""
+    step_iter = min(max_iter, 20)  # a converging load step needs ~5-15 iterations; fail fast past a limit point
+    failed_at = 1.0 + inc if u0 is None else 1.0  # smallest load factor that failed (bisection towards it)
     while lam < 1.0:
         target = min(1.0, lam + inc)
+        if target >= failed_at:
+            target = lam + 0.5 * (failed_at - lam)
+            inc = target - lam
         u_new, conv, it, res, fac_new, why = _newton(
             model, solver, material, target * z, target * g, u,
-            rtol=rtol, max_iter=max_iter, stats=stats, history=history, lam=target,
+            rtol=rtol, max_iter=step_iter if target < 1.0 or u0 is not None else max_iter, stats=stats,
+            history=history, lam=target,
         )
         total_it += it
         if conv:
             lam, u, fac, steps = target, u_new, fac_new, steps + 1
             inc = min(2.0 * inc, 1.0)
         else:
+            failed_at = min(failed_at, target)
             inc *= 0.5
             if inc < min_load_increment:
                 result = EquilibriumResult(
                     np.asarray(u), False, total_it, res, lam, steps, stats, time.perf_counter() - t0, fac, history
                 )
                 err = ElementInversionError if "inversion" in why else ConvergenceError
-                msg = (
-                    f"equilibrium did not converge: {why} at load factor {target:.4g} "
-                    f"(reached {lam:.4g} of the load; relative residual {res:.3g}, rtol {rtol:g}). "
-                    "Reduce the pressures or check the material parameters."
-                )
+                msg = f"equilibrium did not converge: {why} at load factor {target:.4g} (reached {lam:.4g} of the load"
+                if np.any(z):
+                    msg += f", i.e. pressures up to {lam * float(np.max(z)) / 1e3:.4g} kPa of the {float(np.max(z)) / 1e3:.4g} kPa asked"
+                    vol = _volume_growth(model, u)
+                    if vol is not None:
+                        msg += f"; cavity {vol[0]} volume {vol[1]:+.0%} there"
+                msg += f"; relative residual {res:.3g}, rtol {rtol:g}). "
+                if np.any(z) and lam > 0.0:
+                    msg += ("Beyond this load the cavities likely balloon past their limit point (no equilibrium "
+                            "exists under pressure control): reduce the pressures or check the material.")
+                else:
+                    msg += "Reduce the load or check the material parameters."
                 if raise_on_failure:
                     raise err(msg, result)
                 return result
     return EquilibriumResult(np.asarray(u), True, total_it, res, 1.0, steps, stats, time.perf_counter() - t0, fac, history)
+
+
+def _volume_growth(model: FEModel, u):
+    """(name, relative volume change) of the most inflated cavity at ``u``, or None without cavities."""
+    if not model.m:
+        return None
+    v0 = np.asarray(model.cavity_volumes(jnp.zeros(model.n)))
+    v = np.asarray(model.cavity_volumes(jnp.asarray(u)))
+    g = v / v0 - 1.0
+    i = int(np.argmax(g))
+    return model.cavity_names[i], float(g[i])
 
 
 def equilibrium_function(model: FEModel, *, rtol: float = 1e-11, solver: str = "auto", **kw):

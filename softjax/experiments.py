@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import SoftjaxError
 
-__all__ = ["inverse_statics", "tracking_metrics", "curled_target", "ExperimentResult", "run_experiment", "plot_experiment",
+__all__ = ["inverse_statics", "tracking_metrics", "curled_target", "curled_pressures", "curl_direction", "ExperimentResult", "run_experiment", "plot_experiment",
            "TASKS", "PLANTS"]
 
 TASKS = ("to-rest", "to-curled", "circle")
@@ -42,12 +42,13 @@ def _static_gain(lin):
 
 
 def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_max=None, marker: str = "tip",
-                    reg: float = 1e-4, iters: int = 8, tol: float = 1e-5, z_init=None):
+                    reg: float = 1e-4, iters: int = 8, tol: float = 1e-5, z_init=None, axes=(0, 1, 2)):
     """Pressures 0 <= z <= z_max putting ``marker`` at ``target`` (m, model frame).
 
     Bounded least squares (scipy lsq_linear) on the linearization's static gain J, min |J dz + p(z) - target|^2 +
-    reg |z / z_max|^2; with ``model`` given, iterated on the nonlinear equilibrium p(z) (a Gauss-Newton with the
-    linear J, stopping at |p(z) - target| <= tol). Returns (z, position reached, info)."""
+    reg |z / z_max|^2 over the coordinates ``axes`` (default x, y, z; (0, 1): horizontal position only); with
+    ``model`` given, iterated on the nonlinear equilibrium p(z) (a Gauss-Newton with the linear J, stopping at
+    |p(z) - target| <= tol on those axes). Returns (z, position reached, info)."""
     from scipy.optimize import lsq_linear
 
     m = lin.H.shape[0]
@@ -58,6 +59,7 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
     i = lin.marker_names.index(marker) if marker in lin.marker_names else None
     if i is None:
         raise SoftjaxError(f"inverse statics: no marker {marker!r} (markers: {', '.join(lin.marker_names)})")
+    ax = list(axes)
     Jall = _static_gain(lin)
     J = Jall[3 * i:3 * i + 3]
     p0 = np.asarray(lin.markers_q0).reshape(-1, 3)[i]
@@ -65,8 +67,8 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
     scale = np.max(np.abs(J * z_max[None, :]))
 
     def solve(p, z):
-        A = np.vstack([J * z_max[None, :] / scale, np.sqrt(reg) * np.eye(m)])
-        b = np.concatenate([(target - p) / scale + J @ z / scale, np.zeros(m)])
+        A = np.vstack([J[ax] * z_max[None, :] / scale, np.sqrt(reg) * np.eye(m)])
+        b = np.concatenate([(target - p)[ax] / scale + J[ax] @ z / scale, np.zeros(m)])
         res = lsq_linear(A, b, bounds=(0.0, 1.0))
         return res.x * z_max
 
@@ -74,7 +76,7 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
     p = p0 + J @ (z - z0)
     z = solve(p, z)
     p = p0 + J @ (z - z0)
-    info = {"iterations": 0, "linear_error_m": float(np.linalg.norm(p - target))}
+    info = {"iterations": 0, "linear_error_m": float(np.linalg.norm((p - target)[ax]))}
     if model is not None:
         from .equilibrium import solve_equilibrium
 
@@ -83,7 +85,7 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
             eq = solve_equilibrium(model, material, z, gravity, u0=u)
             u = eq.u
             p = np.asarray(model.marker_positions(u))[i]
-            err = float(np.linalg.norm(p - target))
+            err = float(np.linalg.norm((p - target)[ax]))
             info.update(iterations=it, error_m=err)
             info.setdefault("history", []).append(err)
             if err <= tol:
@@ -95,29 +97,62 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
     return z, p, info
 
 
-def curled_target(lin, *, z_max=None, fraction: float = 0.5, azimuth_deg: float = 30.0):
-    """A default reachable "curled" tip target: the linear static tip position for the pressures
-    fraction * z_max * max(0, cos(angle)) on every cavity, the angle being between the cavity's lateral tip push and
-    a direction ``azimuth_deg`` from the strongest cavity's (so two neighbouring cavity columns share the work)."""
-    m = lin.H.shape[0]
-    z_max = np.full(m, 40e3) if z_max is None else np.broadcast_to(np.asarray(z_max, dtype=np.float64), (m,))
+def _lateral_push(lin, z_max):
+    """Tip lateral (x, y) displacement per cavity at its max pressure on the linear static gain: (2, m) m."""
     i = _tip_index(list(lin.marker_names))
     J = _static_gain(lin)[3 * i:3 * i + 3]
-    lat = J[:2] * z_max[None, :]
+    return J[:2] * z_max[None, :], J
+
+
+def _zmax(lin, z_max):
+    m = lin.H.shape[0]
+    return np.full(m, 40e3) if z_max is None else np.broadcast_to(np.asarray(z_max, dtype=np.float64), (m,))
+
+
+def curl_direction(lin, *, z_max=None, azimuth_deg: float = 45.0) -> np.ndarray:
+    """Unit (x, y) direction of the curled pose: ``azimuth_deg`` from the strongest cavity's lateral tip push
+    (towards its neighbouring cavity column), in the model frame."""
+    lat, _ = _lateral_push(lin, _zmax(lin, z_max))
     j = int(np.argmax(np.linalg.norm(lat, axis=0)))
-    a = np.deg2rad(azimuth_deg)
     d0 = lat[:, j] / np.linalg.norm(lat[:, j])
-    u = np.array([np.cos(a) * d0[0] - np.sin(a) * d0[1], np.sin(a) * d0[0] + np.cos(a) * d0[1]])
+    # rotate towards the neighbouring column with the larger push at +/- 90 deg
+    a = np.deg2rad(azimuth_deg)
+    best = None
+    for sgn in (1.0, -1.0):
+        u = np.array([np.cos(sgn * a) * d0[0] - np.sin(sgn * a) * d0[1], np.sin(sgn * a) * d0[0] + np.cos(sgn * a) * d0[1]])
+        score = float(np.sum(np.clip(lat.T @ u, 0, None)))
+        if best is None or score > best[0] + 1e-12 * abs(score):
+            best = (score, u)
+    return best[1]
+
+
+def curled_pressures(lin, *, z_max=None, fraction: float = 1.0, azimuth_deg: float = 45.0) -> np.ndarray:
+    """The "curled" pose's pressures (Pa): every cavity whose lateral tip push points within 90 deg of the curl
+    direction (:func:`curl_direction`) at ``fraction`` * max_pressure * cos(angle) / max cos, the others at 0.
+    With 45 deg the two neighbouring cavity columns of all three segments share the work equally."""
+    zm = _zmax(lin, z_max)
+    lat, _ = _lateral_push(lin, zm)
+    u = curl_direction(lin, z_max=zm, azimuth_deg=azimuth_deg)
     cos = (lat.T @ u) / np.maximum(np.linalg.norm(lat, axis=0), 1e-300)
-    z = fraction * z_max * np.clip(cos, 0.0, None)
+    w = np.clip(cos, 0.0, None)
+    w = np.where(w > 1e-6, w, 0.0)
+    return fraction * zm * w / w.max()
+
+
+def curled_target(lin, *, z_max=None, fraction: float = 1.0, azimuth_deg: float = 45.0):
+    """Tip position of :func:`curled_pressures` on the linear static gain (m, model frame)."""
+    i = _tip_index(list(lin.marker_names))
+    J = _static_gain(lin)[3 * i:3 * i + 3]
+    z = curled_pressures(lin, z_max=z_max, fraction=fraction, azimuth_deg=azimuth_deg)
     tip0 = np.asarray(lin.markers_q0).reshape(-1, 3)[i]
-    return tip0 + J @ z
+    return tip0 + J @ (z - np.asarray(lin.z0, dtype=np.float64))
 
 
-def tracking_metrics(times, tip, ref, *, settle: bool = True, after: float = 0.0) -> dict:
-    """ITAE (m s^2), 3 % settling time (s) and max error (m) of the tip error (module docstring)."""
+def tracking_metrics(times, tip, ref, *, settle: bool = True, after: float = 0.0, axes=(0, 1, 2)) -> dict:
+    """ITAE (m s^2), 3 % settling time (s) and max error (m) of the tip error (module docstring); ``axes``: the
+    coordinates the error is measured in ((0, 1): horizontal, as the paper's Fig. 9)."""
     t = np.asarray(times, dtype=np.float64)
-    e = np.linalg.norm(np.asarray(tip) - np.asarray(ref), axis=1)
+    e = np.linalg.norm((np.asarray(tip) - np.asarray(ref))[:, list(axes)], axis=1)
     if not np.all(np.isfinite(e)):
         raise SoftjaxError("tracking metrics: non-finite tip positions")
     out = {"itae": float(np.trapezoid(t * e, t)) if hasattr(np, "trapezoid") else float(np.trapz(t * e, t))}
@@ -137,6 +172,25 @@ def tracking_metrics(times, tip, ref, *, settle: bool = True, after: float = 0.0
     out["max_error_m"] = float(e[mask].max())
     out["initial_error_m"] = float(e[0])
     return out
+
+
+def _valve(command, tau, h, z_init):
+    """Feedback wrapper: the applied pressures follow ``command(t, y)`` through the exact discretisation (step h)
+    of the first-order lag tau dz/dt = z_cmd - z, from ``z_init``."""
+    c = 1.0 - np.exp(-h / tau)
+    state = {"z": np.array(z_init, dtype=np.float64)}
+
+    def f(t, y):
+        state["z"] = state["z"] + c * (np.asarray(command(t, y), dtype=np.float64) - state["z"])
+        return state["z"].copy()
+
+    return f
+
+
+def _n_times(duration, dt):
+    from .dynamics import _steps
+
+    return _steps(duration, dt) + 1
 
 
 def _improvement(o, c):
@@ -161,6 +215,7 @@ class ExperimentResult:
     open_markers: np.ndarray | None = None
     closed_markers: np.ndarray | None = None
     closed_trajectory: object = None  # dynamics.Trajectory (states every keep_states steps, for VTU series)
+    open_trajectory: object = None  # dynamics.Trajectory of the open-loop run (reusable: run_experiment(open_loop=))
 
     def to_json(self) -> dict:
         return self.metrics
@@ -182,16 +237,27 @@ def _plant(lin, plant, dt, model=None, material=None):
 
 def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, material=None, dt: float | None = None,
                    duration: float | None = None, z_curled=None, target=None, radius: float | None = None,
-                   period: float = 4.0, periods: int = 2, noise: float = 0.0, seed: int = 0,
-                   progress: bool = False, keep_states: int | None = None) -> ExperimentResult:
+                   center_offset: float | None = None, curl_fraction: float = 1.0, period: float = 4.0,
+                   periods: int = 2, noise: float = 0.0, seed: int = 0,
+                   progress: bool = False, keep_states: int | None = None, open_loop=None,
+                   valve_time_constant: float = 0.0) -> ExperimentResult:
     """One experiment, open loop and closed loop, on the full-order plant (eq. 19 linear, eq. 1 nonlinear).
 
     to-rest: start at the plant's equilibrium under z_curled, command z = 0 (rest); to-curled: start at rest,
-    command z_curled. Open loop: a pressure step; closed loop: the controller with reference (u_ref, x_ref) =
-    the target input and the ROM's equilibrium. circle: tip reference on a horizontal circle of ``radius``
-    around the rest tip (radius ramped in over the first period), quasi-static feedforward from inverse statics
-    on the linearization, open loop = feedforward, closed loop = feedforward + feedback about the quasi-static
-    ROM state. ``noise``: standard deviation (m) of marker noise seen by the controller."""
+    command z_curled (default :func:`curled_pressures` with ``curl_fraction``; or inverse statics to ``target``).
+    The target pose is the plant's own equilibrium under the commanded pressures. Open loop: a pressure step;
+    closed loop: the controller with reference (u_ref, x_ref) = the target input and the ROM's equilibrium.
+    circle: "towards one side of the resting arm pose" (paper §IV-B.3): a horizontal circle of ``radius`` whose
+    centre lies ``center_offset`` from the rest tip in the curl direction (:func:`curl_direction`); the reference
+    spirals out from the rest tip onto the circle over the first period, then goes round ``periods`` times.
+    Quasi-static feedforward from inverse statics of the horizontal tip position on the linearization (the
+    controller's own model); open loop = feedforward, closed loop = feedforward + feedback about the quasi-static
+    ROM state; the circle's error is the horizontal (x, y) tip error, as in the paper's Fig. 9.
+    ``noise``: standard deviation (m) of marker noise seen by the controller. ``open_loop``: the open-loop
+    trajectory of an earlier run of the same task, plant and settings (``result.open_trajectory``), reused instead
+    of simulated again (e.g. to compare two controllers). ``valve_time_constant`` (s): the cavity pressures follow
+    the commanded ones (open-loop schedule or controller output) through a first-order lag, the proportional
+    valves' and tubing's response; 0 = ideal valves. The controller's observer is not told (unmodelled)."""
     from .schedule import PressureSchedule
 
     if task not in TASKS:
@@ -219,9 +285,10 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         return np.asarray(model.marker_positions(eq.u)), {"u0": eq.u}
 
     if task in ("to-rest", "to-curled"):
-        if z_curled is None:
-            tgt = curled_target(lin, z_max=ctrl.z_max) if target is None else np.asarray(target)
-            z_curled, _, _ = inverse_statics(lin, tgt, model=model if plant == "nonlinear" else None,
+        if z_curled is None and target is None:
+            z_curled = curled_pressures(lin, z_max=ctrl.z_max, fraction=curl_fraction)
+        elif z_curled is None:
+            z_curled, _, _ = inverse_statics(lin, np.asarray(target), model=model if plant == "nonlinear" else None,
                                              material=material, gravity=getattr(sim, "g", None), z_max=ctrl.z_max)
         z_curled = np.asarray(z_curled, dtype=np.float64)
         z_from, z_to = (z_curled, z0) if task == "to-rest" else (z0, z_curled)
@@ -237,19 +304,27 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         after = 0.0
     else:
         duration = period * (periods + 1) if duration is None else float(duration)
-        if radius is None:
-            radius = 0.4 * float(np.linalg.norm((curled_target(lin, z_max=ctrl.z_max)
-                                                 - np.asarray(lin.markers_q0).reshape(-1, 3)[tip_i])[:2]))
+        reach = float(np.linalg.norm((curled_target(lin, z_max=ctrl.z_max, fraction=curl_fraction)
+                                      - np.asarray(lin.markers_q0).reshape(-1, 3)[tip_i])[:2]))
+        radius = 0.25 * reach if radius is None else float(radius)
+        center_offset = 1.25 * radius if center_offset is None else float(center_offset)
+        if radius <= 0 or center_offset < 0:
+            raise SoftjaxError(f"circle: radius {radius} m must be > 0 and centre offset {center_offset} m >= 0")
         z_rest = z0
         y_rest, init = equilibrium_tip(z_rest)
-        c = y_rest[tip_i]
+        rest_tip = y_rest[tip_i]
+        dirn = curl_direction(lin, z_max=ctrl.z_max)
+        c = rest_tip + center_offset * np.array([dirn[0], dirn[1], 0.0])
+        phi0 = np.arctan2(-dirn[1], -dirn[0])  # start on the circle's point nearest the rest tip
         w = 2 * np.pi / period
 
         def ref_fn(t):
             t = np.asarray(t, dtype=np.float64)
             s = np.clip(t / period, 0, 1)
-            s = s * s * (3 - 2 * s)  # smoothstep ramp-in of the radius over the first period
-            return c[None, :] + radius * s[:, None] * np.stack([np.cos(w * t), np.sin(w * t), 0 * t], axis=1)
+            s = s * s * (3 - 2 * s)  # smoothstep: spiral out from the rest tip onto the circle over one period
+            ph = phi0 + w * t
+            circ = c[None, :] + radius * np.stack([np.cos(ph), np.sin(ph), 0 * t], axis=1)
+            return rest_tip[None, :] + s[:, None] * (circ - rest_tip[None, :])
 
         tg = np.arange(0.0, duration + 0.5 * h, min(0.05, period / 40))
         P = ref_fn(tg)
@@ -258,7 +333,7 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         p_lin0 = np.asarray(lin.markers_q0).reshape(-1, 3)[tip_i]
         for j, p in enumerate(P):
             # feedforward relative to the linear model's own rest tip (its q0 is the nonlinear rest equilibrium)
-            Z[j], _, _ = inverse_statics(lin, p - c + p_lin0, z_max=ctrl.z_max, z_init=zprev)
+            Z[j], _, _ = inverse_statics(lin, p - rest_tip + p_lin0, z_max=ctrl.z_max, z_init=zprev, axes=(0, 1))
             zprev = Z[j]
         sched = PressureSchedule.from_dict(tg, {n: Z[:, i] for i, n in enumerate(names)}, names,
                                            interpolation="linear")
@@ -278,8 +353,19 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         after = period
 
     kw = {"d0": init["d0"]} if plant == "linear" else {"u0": init["u0"]}  # start at the plant's own equilibrium
+    if valve_time_constant < 0:
+        raise SoftjaxError(f"valve time constant must be >= 0 s, got {valve_time_constant}")
+    z_init = sched.sample([0.0])[0] if task == "circle" else (z_curled if task == "to-rest" else z0)
     # open loop
-    tr_o = sim.run(sched, duration, progress=progress, **kw)
+    if open_loop is not None:
+        tr_o = open_loop
+        if len(tr_o.times) != _n_times(duration, dt):
+            raise SoftjaxError("run_experiment: the open_loop trajectory given has another duration or time step")
+    elif valve_time_constant > 0:
+        tr_o = sim.run(sched, duration, progress=progress, feedback=_valve(
+            lambda t, y: sched.sample([t + dt])[0], valve_time_constant, dt, z_init), **kw)
+    else:
+        tr_o = sim.run(sched, duration, progress=progress, **kw)
     # closed loop
     ctrl.reset(xi0, reference)
     fb = ctrl.feedback()
@@ -289,6 +375,8 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         def fb(t, y):  # noqa: F811
             return base(t, np.asarray(y) + noise * rng.standard_normal(np.shape(y)))
 
+    if valve_time_constant > 0:
+        fb = _valve(fb, valve_time_constant, dt, z_init)
     tr_c = sim.run(sched, duration, progress=progress, feedback=fb, stride=keep_states, **kw)
     times = tr_o.times
     if ref_fn is None:
@@ -296,8 +384,9 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
     else:
         ref = ref_fn(times)
     settle = ref_fn is None
-    mo = tracking_metrics(times, tr_o.markers[:, tip_i], ref, settle=settle, after=after)
-    mc = tracking_metrics(times, tr_c.markers[:, tip_i], ref, settle=settle, after=after)
+    axes = (0, 1, 2) if settle else (0, 1)
+    mo = tracking_metrics(times, tr_o.markers[:, tip_i], ref, settle=settle, after=after, axes=axes)
+    mc = tracking_metrics(times, tr_c.markers[:, tip_i], ref, settle=settle, after=after, axes=axes)
     zc = np.array(ctrl.log_z)
     metrics = {
         "task": task, "plant": plant,
@@ -315,10 +404,15 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         metrics["step_m"] = float(np.linalg.norm(tr_o.markers[0, tip_i] - ref[0]))
     else:
         metrics["radius_m"] = float(radius)
+        metrics["center_offset_m"] = float(np.linalg.norm((c - rest_tip)[:2]))
+        metrics["center_m"] = [float(x) for x in c]
         metrics["period_s"] = float(period)
+        metrics["error_axes"] = "xy"
+        zff = sched.sample(times)
+        metrics["feedforward_pressure_max_pa"] = float(zff.max())
     return ExperimentResult(task, plant, times, ref, tr_o.markers[:, tip_i], tr_c.markers[:, tip_i], zc,
                             np.array(ctrl.log_t), sched.sample(times), metrics, time.perf_counter() - t_start,
-                            tr_o.markers, tr_c.markers, tr_c if keep_states else None)
+                            tr_o.markers, tr_c.markers, tr_c if keep_states else None, tr_o)
 
 
 def plot_experiment(res: ExperimentResult, path, *, title: str | None = None):

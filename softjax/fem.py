@@ -148,6 +148,7 @@ class FEModel:
         cavities: dict[str, str] | None = None,
         markers: dict[str, tuple] | None = None,
         mass: str = "consistent",
+        cavity_gains=None,
     ):
         self.mesh = mesh
         N = mesh.n_nodes
@@ -183,6 +184,12 @@ class FEModel:
             tris.append(t)
             owner.append(np.full(len(t), c))
         self.m = len(self.cavity_names)
+        # pressure load of cavity c: cavity_gains[c] * z_c * dV_c/dq (1 for a geometrically faithful mesh; a mesh
+        # surrogate's calibration otherwise, see meshes/README.md)
+        gains = np.ones(self.m) if cavity_gains is None else np.asarray(cavity_gains, dtype=np.float64).reshape(-1)
+        if gains.shape != (self.m,) or not np.all(np.isfinite(gains)) or np.any(gains <= 0):
+            raise ValueError(f"cavity_gains must be {self.m} positive numbers, got {cavity_gains!r}")
+        self.cavity_gains = gains
         tri = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
         self._tri_owner = np.concatenate(owner) if owner else np.zeros(0, np.int64)
         tri_dofs = (3 * tri[:, :, None] + np.arange(3)[None, None, :]).reshape(-1, 9)
@@ -232,6 +239,7 @@ class FEModel:
             cavities={a.name: a.surface for a in robot.actuators},
             markers={m.name: m.position for m in robot.markers},
             mass=robot.mass,
+            cavity_gains=[a.pressure_gain for a in robot.actuators],
         )
         model.robot = robot
         return model
@@ -245,6 +253,7 @@ class FEModel:
         dm_inv = jnp.asarray(self._dm_inv)
         vol = jnp.asarray(self.rest_volumes)
         owner = jnp.asarray(self._tri_owner)
+        gains = jnp.asarray(self.cavity_gains)
         node_vol = jnp.asarray(self._node_volume)
         tet_scatter = jnp.asarray(self.pattern.tet_scatter)
         tri_scatter = jnp.asarray(self.pattern.tri_scatter)
@@ -278,7 +287,7 @@ class FEModel:
         def energy(u, material, z, g):
             e = internal_energy(u, material) - jnp.dot(gravity_force(material, g), u)
             if has_tri:
-                e = e - jnp.dot(jnp.asarray(z), cavity_volumes(u))
+                e = e - jnp.dot(gains * jnp.asarray(z), cavity_volumes(u))
             return e
 
         def element_jacobians(u):
@@ -296,7 +305,7 @@ class FEModel:
             idx = [tet_scatter]
             if has_tri:
                 xt = positions_flat(u)[tri_dofs_j]
-                ht = -jnp.asarray(z)[owner][:, None, None] * _tri_hessian(xt)
+                ht = -(gains * jnp.asarray(z))[owner][:, None, None] * _tri_hessian(xt)
                 if project:
                     ht = _project_psd(ht)
                 vals.append(ht.reshape(-1))
@@ -321,7 +330,7 @@ class FEModel:
         def actuation_matrix(u):
             if not has_tri:
                 return jnp.zeros((0, n))
-            return jax.jacrev(cavity_volumes)(u)
+            return gains[:, None] * jax.jacrev(cavity_volumes)(u)
 
         mt = jnp.asarray(tets[self.marker_tets]) if len(self.marker_tets) else jnp.zeros((0, 4), jnp.int64)
         mw = jnp.asarray(self.marker_weights)

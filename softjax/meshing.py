@@ -825,14 +825,28 @@ def _f(x: float) -> str:
     return repr(float(x))
 
 
-def write_robot_toml(path, mesh_file: str, geometry: ArmGeometry = ARM) -> None:
-    """Write the softjax robot TOML for the arm.
+#: material, damping and actuation of the shipped arm (meshes/README.md, docs/calibration/): Dragon Skin 30,
+#: max_pressure 200 kPa; Rayleigh damping calibrated to the paper's open-loop settling times on each mesh; the
+#: faceted coarse mesh's pressure_gain calibrated to arm_paper's single-cavity response (scripts/calibrate_arm.py)
+CALIBRATION = {
+    "paper": {"young_modulus": 983000.0, "poisson_ratio": 0.45, "density": 1080.0, "rayleigh_alpha": 0.85,
+              "rayleigh_beta": 0.00098, "max_pressure": 200e3, "pressure_gain": 1.0},
+    "coarse": {"young_modulus": 983000.0, "poisson_ratio": 0.45, "density": 1080.0, "rayleigh_alpha": 0.063,
+               "rayleigh_beta": 0.00163, "max_pressure": 200e3, "pressure_gain": 2.28},
+}
+
+
+def write_robot_toml(path, mesh_file: str, geometry: ArmGeometry = ARM, *, preset: str = "paper") -> None:
+    """Write the softjax robot TOML for the arm, with the calibrated values of ``preset`` (:data:`CALIBRATION`;
+    a preset without its own calibration gets arm_paper's: calibrate its damping and pressure_gain with
+    scripts/calibrate_arm.py before trusting its numbers).
 
     ``mesh_file`` is written relative to the TOML's directory: a bare file
     name is taken as already relative to it; a path with a directory part (or
     an absolute path) is interpreted from the current directory and rewritten
     relative to the TOML.
     """
+    cal = CALIBRATION.get(preset, CALIBRATION["paper"])
     path = Path(path)
     mf = Path(mesh_file)
     if mf.is_absolute() or mf.parent != Path("."):
@@ -851,16 +865,17 @@ def write_robot_toml(path, mesh_file: str, geometry: ArmGeometry = ARM) -> None:
         "",
         "[material]",
         'model = "neo-hookean"',
-        "# platinum-cure silicone of the Dragon Skin 20/30 class:",
-        "# initial shear modulus mu ~ 0.15 MPa -> E = 3 mu (nearly incompressible)",
-        f"young_modulus = {_f(4.5e5)}  # Pa",
-        f"poisson_ratio = {_f(0.45)}",
-        f"density = {_f(1070.0)}  # kg/m^3",
+        "# Dragon Skin 30 (Smooth-On datasheet: 100 % modulus 86 psi = 0.593 MPa, specific gravity 1.08);",
+        "# neo-Hookean fit of that point: mu = 0.593 MPa / (2 - 1/2^2) = 0.339 MPa, E = 2 mu (1 + nu) (meshes/README.md)",
+        f"young_modulus = {_f(cal['young_modulus'])}  # Pa",
+        f"poisson_ratio = {_f(cal['poisson_ratio'])}",
+        f"density = {_f(cal['density'])}  # kg/m^3",
         'mass = "consistent"',
         "",
         "[damping]",
-        f"rayleigh_alpha = {_f(0.6)}  # 1/s",
-        f"rayleigh_beta = {_f(0.006)}  # s",
+        f"rayleigh_alpha = {_f(cal['rayleigh_alpha'])}  # 1/s: open-loop settling of Table I "
+        "(scripts/calibrate_arm.py damping)",
+        f"rayleigh_beta = {_f(cal['rayleigh_beta'])}  # s",
         "",
         "[gravity]",
         f"vector = [{_f(0.0)}, {_f(0.0)}, {_f(-9.81)}]  # m/s^2",
@@ -876,9 +891,12 @@ def write_robot_toml(path, mesh_file: str, geometry: ArmGeometry = ARM) -> None:
                 f"[[actuator]]  # segment {k + 1}, azimuth {geometry.cavity_azimuth_deg(j):g} deg",
                 f'name = "cavity_{n}"',
                 f'surface = "cavity_{n}"',
-                f"max_pressure = {_f(40e3)}  # Pa",
-                "",
+                f"max_pressure = {_f(cal['max_pressure'])}  # Pa",
             ]
+            if cal["pressure_gain"] != 1.0:
+                lines.append(f"pressure_gain = {_f(cal['pressure_gain'])}  # faceted cavities: calibrated to "
+                             "arm_paper (meshes/README.md)")
+            lines.append("")
     for name, (x, y, z) in marker_positions(geometry).items():
         lines += [
             "[[marker]]",
@@ -909,7 +927,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     s = generate_arm_mesh(out, preset=args.preset, size=args.size, verbose=args.verbose)
     if not args.no_toml:
-        write_robot_toml(out.with_suffix(".toml"), out.name)
+        write_robot_toml(out.with_suffix(".toml"), out.name, preset=args.preset)
     q = s["quality"]
     v = np.asarray(s["cavity_volumes"])
     ve = s["cavity_volume_exact"]

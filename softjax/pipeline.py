@@ -33,10 +33,14 @@ PAPER_TABLE1 = {"to_rest": {"itae_open": 691.52, "itae_closed": 224.56, "itae_pc
                 "to_curled": {"itae_open": 242.19, "itae_closed": 209.24, "itae_pct": 13.61, "ts_open": 3.52,
                               "ts_closed": 1.6, "ts_pct": 54.55}}
 PAPER_CIRCLE_MAX_ERROR_M = 0.01175
-# the "real arm" of the identification demo (hidden from the fit): stiffer and more damped than the nominal TOML
-# alpha stays at the nominal value (one multi-step recording cannot separate alpha from beta: issue 6)
-HIDDEN = {"alpha": 0.6, "beta": 0.0045, "young_modulus": 5.4e5}
+# the "real arm" of the identification demo (hidden from the fit), relative to the nominal TOML: 20 % stiffer,
+# 25 % less stiffness damping; alpha stays at the nominal value (one multi-step recording does not separate alpha
+# from beta)
+HIDDEN_FACTORS = {"alpha": 1.0, "beta": 0.75, "young_modulus": 1.2}
 FITTED = ("beta", "young_modulus")
+# identification demo: pressure steps at this fraction of max_pressure (moderate motion, where the linearization
+# about rest that the default fit uses is accurate; large-motion fits are future work)
+ID_PRESSURE_FRACTION = 0.1
 
 
 def shipped_robot_path(mesh: str = "coarse") -> Path:
@@ -106,9 +110,9 @@ class StageCache:
 
 
 # ----------------------------------------------------------------------------------------------- figures
-def _render_arm(model, states, path, titles, scale: float = 10.0):
-    """3D pictures of the arm (outer surface translucent, cavities coloured) for displacement vectors, the
-    displacement magnified ``scale`` times."""
+def _render_arm(model, states, path, titles, scale: float = 1.0):
+    """3D pictures of the arm (outer surface translucent, cavities coloured) for displacement vectors, at true
+    scale unless ``scale`` magnifies the displacement."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -118,9 +122,14 @@ def _render_arm(model, states, path, titles, scale: float = 10.0):
     faces = model.mesh.boundary_faces()
     cav = {tuple(sorted(f)) for tris in model.cavity_triangles.values() for f in np.asarray(tris)}
     is_cav = np.array([tuple(sorted(f)) in cav for f in faces])
-    fig = plt.figure(figsize=(4.5 * len(states), 7.5))
+    fig = plt.figure(figsize=(4.8 * len(states) + 1.6, 7.5))
     X0 = np.asarray(model.mesh.points)
     colors = plt.cm.tab20(np.linspace(0, 1, max(len(model.cavity_triangles), 1)))
+    Xall = [X0 + scale * np.asarray(model.full_displacement(u)) for u in states]
+    lo = np.min([x.min(0) for x in Xall], axis=0) * 1e3
+    hi = np.max([x.max(0) for x in Xall], axis=0) * 1e3
+    half = 0.5 * float(np.max(hi - lo)) + 5.0
+    mid = 0.5 * (lo + hi)
     for i, (u, title) in enumerate(zip(states, titles)):
         ax = fig.add_subplot(1, len(states), i + 1, projection="3d")
         full = np.asarray(model.full_displacement(u))
@@ -134,18 +143,28 @@ def _render_arm(model, states, path, titles, scale: float = 10.0):
         mk0 = np.asarray(model.marker_rest)
         mk = (mk0 + scale * (np.asarray(model.marker_positions(u)) - mk0)) * 1e3
         ax.scatter(mk[:, 0], mk[:, 1], mk[:, 2], color="k", s=12)
-        lo, hi = X0.min(0) * 1e3, X0.max(0) * 1e3
-        w = 0.5 * (hi[2] - lo[2]) * 0.45
-        ax.set_xlim(-w, w)
-        ax.set_ylim(-w, w)
-        ax.set_zlim(lo[2] - 5, hi[2] + 5)
-        ax.set_box_aspect((2 * w, 2 * w, hi[2] - lo[2] + 10))
-        ax.set_xlabel("x [mm]")
-        ax.set_ylabel("y [mm]")
-        ax.set_zlabel("z [mm]")
-        ax.set_title(title + f"\n(displacement x{scale:g})", fontsize=8, wrap=True)
+        # equal axes (true proportions), one common box for all panels
+        wx = max(0.5 * float(hi[0] - lo[0]), 0.5 * float(hi[1] - lo[1])) + 5.0
+        ax.set_xlim(mid[0] - wx, mid[0] + wx)
+        ax.set_ylim(mid[1] - wx, mid[1] + wx)
+        ax.set_zlim(mid[2] - half, mid[2] + half)
+        ax.set_box_aspect((2 * wx, 2 * wx, 2 * half))
+        from matplotlib.ticker import MaxNLocator
+
+        for a in (ax.xaxis, ax.yaxis):
+            a.set_major_locator(MaxNLocator(3))
+        ax.tick_params(labelsize=7)
+        ax.set_xlabel("x [mm]", fontsize=8)
+        ax.set_ylabel("y [mm]", fontsize=8)
+        ax.set_zlabel("z [mm]", fontsize=8)
+        ax.set_title(title + ("" if scale == 1 else f"\n(displacement x{scale:g})"), fontsize=8, wrap=True)
         ax.view_init(elev=12, azim=-60)
-    fig.tight_layout()
+    from matplotlib.patches import Patch
+
+    handles = [Patch(color=colors[j], label=n) for j, n in enumerate(model.cavity_triangles)]
+    fig.legend(handles=handles, loc="center right", fontsize=7, title="cavities (segment-major)",
+               title_fontsize=7)
+    fig.tight_layout(rect=(0, 0, 1 - 1.4 / fig.get_figwidth(), 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -176,7 +195,7 @@ def _plot_circle(res, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    c = res.reference[0]
+    c = res.reference[0]  # the reference starts at the rest tip
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.8))
     ax[0].plot((res.reference[:, 0] - c[0]) * 1e3, (res.reference[:, 1] - c[1]) * 1e3, "r-", label="reference")
     ax[0].plot((res.open_tip[:, 0] - c[0]) * 1e3, (res.open_tip[:, 1] - c[1]) * 1e3, "--", color="gray",
@@ -184,15 +203,58 @@ def _plot_circle(res, path):
     ax[0].plot((res.closed_tip[:, 0] - c[0]) * 1e3, (res.closed_tip[:, 1] - c[1]) * 1e3, "b-", lw=1,
                label="closed loop")
     ax[0].set_aspect("equal")
-    ax[0].set_xlabel("x [mm] (0: rest)")
-    ax[0].set_ylabel("y [mm]")
+    ax[0].set_xlabel("x - rest tip x [mm]")
+    ax[0].set_ylabel("y - rest tip y [mm]")
     ax[0].legend(fontsize=8)
-    ax[1].plot(res.times, np.linalg.norm(res.open_tip - res.reference, axis=1) * 1e3, "--", label="open loop")
-    ax[1].plot(res.times, np.linalg.norm(res.closed_tip - res.reference, axis=1) * 1e3, label="closed loop")
+    ax[0].plot([0], [0], "k+", ms=10, label="rest tip")
+    ax[1].plot(res.times, np.linalg.norm((res.open_tip - res.reference)[:, :2], axis=1) * 1e3, "--",
+               label="open loop")
+    ax[1].plot(res.times, np.linalg.norm((res.closed_tip - res.reference)[:, :2], axis=1) * 1e3, label="closed loop")
+    ax[1].axvline(res.metrics.get("period_s", 0.0), color="gray", lw=0.8, ls=":", label="end of ramp-in")
     ax[1].set_xlabel("time [s]")
-    ax[1].set_ylabel("tip error [mm]")
+    ax[1].set_ylabel("horizontal tip error [mm]")
     ax[1].legend()
     fig.suptitle("circle tracking, nonlinear full-order plant (Fig. 9)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_workspace(st, exps, model, path):
+    """Tip positions (horizontal plane, relative to the rest tip) reached by single cavities and neighbouring
+    pairs up to max_pressure, with the curled pose and the circle's reference."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tip0 = np.asarray(st["markers"])[st["tip"]]
+    fig, ax = plt.subplots(figsize=(6.4, 6.0))
+    colors = plt.cm.tab20(np.linspace(0, 1, max(model.m, 1)))
+    fr = sorted({w["fraction"] for w in st["workspace"]})
+    for w in st["workspace"]:
+        p = (np.asarray(w["tip_m"]) - tip0) * 1e3
+        j = model.cavity_names.index(w["cavities"][0])
+        single = len(w["cavities"]) == 1
+        ax.plot(p[0], p[1], "o" if single else "s", ms=3 + 4 * w["fraction"], color=colors[j],
+                mfc=colors[j] if single else "none")
+    for j, name in enumerate(model.cavity_names):
+        ax.plot([], [], "o", color=colors[j], label=name)
+    ax.plot([], [], "s", mfc="none", color="k", label="with the next cavity\nof its segment")
+    cur = exps["to-curled"]
+    pc = (cur.reference[0] - tip0) * 1e3
+    ax.plot(pc[0], pc[1], "k*", ms=14, label=f"curled pose ({np.linalg.norm(pc) / 10:.1f} cm)")
+    ci = exps["circle"]
+    ax.plot((ci.reference[:, 0] - tip0[0]) * 1e3, (ci.reference[:, 1] - tip0[1]) * 1e3, "r-", lw=1,
+            label="circle reference")
+    ax.plot(0, 0, "k+", ms=12, label="rest tip")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x - rest tip x [mm]")
+    ax.set_ylabel("y - rest tip y [mm]")
+    ax.set_title("tip workspace (nonlinear statics, gravity on): marker size = "
+                 + "/".join(f"{f:.2g}" for f in fr) + " x max_pressure", fontsize=9)
+    ax.legend(fontsize=6, ncol=2, loc="best")
+    ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -224,8 +286,10 @@ def _plot_singular_values(sv, k, path):
 # ----------------------------------------------------------------------------------------------- pipeline
 def _settings(mesh):
     """Experiment settings (the same for both meshes; part of every stage's cache key)."""
-    return dict(pose_duration=8.0, circle_period=4.0, circle_periods=2, snapshot_dt=0.01, snapshot_stride=2,
-                id_duration=3.0, id_dt=0.01, id_max_iter=60, vtu_stride=25)
+    return dict(pose_duration=8.0, circle_period=4.0, circle_periods=1, circle_radius=0.035,
+                circle_center_offset=0.045, curl_fraction=1.0, snapshot_dt=0.01, snapshot_stride=2,
+                snapshot_fraction=0.75, snapshot_duration=0.5, workspace_fractions=(0.5, 1.0), id_duration=3.0, id_dt=0.01,
+                id_max_iter=60, vtu_stride=25)
 
 
 def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str = "all") -> dict:
@@ -250,6 +314,8 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
     h = hashlib.sha256(toml.read_bytes() + Path(robot.mesh_file).read_bytes()).hexdigest()[:16]
     cache = StageCache(out / ".cache", f"{h}-{_source_hash()}")
     S = _settings(mesh)
+    HIDDEN = {k: f * {"alpha": robot.rayleigh_alpha, "beta": robot.rayleigh_beta,
+                      "young_modulus": robot.young_modulus}[k] for k, f in HIDDEN_FACTORS.items()}
     model = FEModel.from_robot(robot)
     mat = Material(robot.young_modulus, robot.poisson_ratio, robot.density)
     zmax = robot.max_pressures
@@ -258,6 +324,8 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
 
     # ---- statics (Fig. 3)
     def statics():
+        from .kinematics import state_summary
+
         eq = solve_equilibrium(model)
         markers = np.asarray(model.marker_positions(eq.u))
         tip = model.marker_names.index("tip") if "tip" in model.marker_names else len(model.marker_names) - 1
@@ -266,13 +334,34 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
             z = np.zeros(model.m)
             z[i] = a.max_pressure
             r = solve_equilibrium(model, None, z, u0=eq.u)
-            d = np.asarray(model.marker_positions(r.u))[tip] - markers[tip]
-            singles[a.name] = {"pressure_pa": a.max_pressure, "tip_displacement_m": d.tolist(),
-                               "tip_displacement_norm_m": float(np.linalg.norm(d)), "iterations": r.iterations}
+            summ = state_summary(model, r.u, eq.u)
+            singles[a.name] = {"pressure_pa": a.max_pressure, "tip_displacement_m": summ["tip_displacement_m"],
+                               "tip_displacement_norm_m": summ["tip_distance_m"], "iterations": r.iterations,
+                               "segment_bend_deg": summ["segment_bend_deg"],
+                               "cavity_volume_change": summ["cavity_volume_change"][a.name],
+                               "max_principal_stretch": summ["max_principal_stretch"], "min_J": summ["min_J"]}
+        # tip workspace: single cavities and neighbouring pairs (same segment, adjacent azimuth) up to max_pressure
+        workspace = []
+        k_seg = 4 if model.m % 4 == 0 else model.m
+        combos = [(i,) for i in range(model.m)] + [(i, (i // k_seg) * k_seg + (i % k_seg + 1) % k_seg)
+                                                    for i in range(model.m)] if model.m > 1 else [(0,)]
+        for c in combos:
+            u = eq.u
+            for f in S["workspace_fractions"]:
+                name = model.cavity_names[c[0]]
+                if len(c) == 1 and f == 1.0:  # solved above
+                    p = markers[tip] + np.asarray(singles[name]["tip_displacement_m"])
+                else:
+                    z = np.zeros(model.m)
+                    z[list(c)] = f * zmax[list(c)]
+                    r = solve_equilibrium(model, None, z, u0=u)
+                    u = r.u
+                    p = np.asarray(model.marker_positions(u))[tip]
+                workspace.append({"cavities": [model.cavity_names[i] for i in c], "fraction": f, "tip_m": p.tolist()})
         return {"u": eq.u, "iterations": eq.iterations, "residual": eq.residual, "markers": markers, "tip": tip,
-                "singles": singles}
+                "singles": singles, "workspace": workspace}
 
-    st = cache.run("statics", {}, statics)
+    st = cache.run("statics", {"workspace": S["workspace_fractions"]}, statics)
     write_vtu(out / "equilibrium_gravity.vtu", model, st["u"], mat)
 
     # ---- linearization
@@ -288,13 +377,15 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
     zeta = modal_damping_ratios(freqs, robot.rayleigh_alpha, robot.rayleigh_beta)
 
     # ---- snapshots (nonlinear single-cavity steps) and POD
-    snap_settings = {"set": "single", "amplitude": 30e3, "duration": 1.0, "dt": S["snapshot_dt"],
-                     "stride": S["snapshot_stride"], "quantity": "velocity"}
+    snap_amp = S["snapshot_fraction"] * float(zmax.min())
+    snap_settings = {"set": "single", "amplitude": snap_amp, "duration": S["snapshot_duration"],
+                     "dt": S["snapshot_dt"], "stride": S["snapshot_stride"], "quantity": "velocity"}
 
     def snapshots():
         path = out / ".cache" / f"snapshots-{cache.key('snapshots', snap_settings, ('statics',))}.h5"
         t = time.perf_counter()
-        generate_snapshots(model, "single", amplitude=30e3, duration=1.0, dt=S["snapshot_dt"], out=path,
+        generate_snapshots(model, "single", amplitude=snap_amp, duration=S["snapshot_duration"],
+                           dt=S["snapshot_dt"], out=path,
                            stride=S["snapshot_stride"], model="nonlinear", quantities=("velocity",),
                            progress=True, overwrite=True)
         return {"path": str(path), "seconds": time.perf_counter() - t}
@@ -322,10 +413,10 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
         ev = C.closed_loop_rightmost(lin, rom, ctrl.L, k=12)
         zs = C.sampled_closed_loop_eigenvalues(lin, ctrl, k=12)
         ctrl_pod = C.synthesize(lin, red["rom_pod"], z_max=zmax)
-        pod_runs = {t: X.run_experiment(lin, ctrl_pod, t, "linear", duration=S["pose_duration"]).metrics
-                    for t in ("to-rest", "to-curled")}
-        modal_runs = {t: X.run_experiment(lin, ctrl, t, "linear", duration=S["pose_duration"]).metrics
-                      for t in ("to-rest", "to-curled")}
+        pod_runs = {t: X.run_experiment(lin, ctrl_pod, t, "linear", duration=S["pose_duration"],
+                                        curl_fraction=S["curl_fraction"]).metrics for t in ("to-rest", "to-curled")}
+        modal_runs = {t: X.run_experiment(lin, ctrl, t, "linear", duration=S["pose_duration"],
+                                          curl_fraction=S["curl_fraction"]).metrics for t in ("to-rest", "to-curled")}
         return {"ctrl": ctrl, "rightmost": ev, "sampled": zs, "pod_info": dict(ctrl_pod.info), "pod_linear": pod_runs,
                 "modal_linear": modal_runs}
 
@@ -338,8 +429,9 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
         def fn():
             res = X.run_experiment(lin, ctrl, task, "nonlinear", model=model, material=mat,
                                    duration=S["pose_duration"] if task != "circle" else None,
-                                   period=S["circle_period"], periods=S["circle_periods"], progress=True,
-                                   keep_states=S["vtu_stride"])
+                                   period=S["circle_period"], periods=S["circle_periods"],
+                                   radius=S["circle_radius"], center_offset=S["circle_center_offset"],
+                                   curl_fraction=S["curl_fraction"], progress=True, keep_states=S["vtu_stride"])
             write_vtu_series(out / "vtu" / task, model, res.closed_trajectory, mat)
             res.closed_trajectory = None
             return res
@@ -348,7 +440,8 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
     exps = {}
     for task in ("to-rest", "to-curled", "circle"):
         exps[task] = cache.run(f"experiment_{task}", {k: S[k] for k in ("pose_duration", "circle_period",
-                                                                       "circle_periods")},
+                                                                       "circle_periods", "circle_radius",
+                                                                       "circle_center_offset", "curl_fraction")},
                                experiment(task), deps=("synthesis",))
     X.plot_experiment(exps["to-rest"], out / "fig7_to_rest.png", title="to rest (Fig. 7), nonlinear full-order plant")
     X.plot_experiment(exps["to-curled"], out / "fig8_to_curled.png",
@@ -358,9 +451,10 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
     zc = np.asarray(exps["to-rest"].metrics["z_curled_pa"])
     u_curled = solve_equilibrium(model, None, zc, u0=st["u"]).u
     _render_arm(model, [st["u"], u_curled], out / "fig3_arm.png",
-                ["rest under gravity", "curled pose (inverse statics):\n" + ", ".join(
+                ["rest under gravity", f"curled pose ({100 * S['curl_fraction']:.0f} % of max_pressure):\n" + ", ".join(
                     f"{n.replace('cavity_', 'c')} {p / 1e3:.0f}" for n, p in zip(model.cavity_names, zc) if p > 500)
                  + " kPa"])
+    _plot_workspace(st, exps, model, out / "workspace.png")
 
     # ---- identification demo
     def identification():
@@ -369,8 +463,9 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
 
         names = model.cavity_names
         tt = np.array([0.0, 0.3, 1.2, 2.1])
-        sched = PressureSchedule.from_dict(tt, {names[0]: [30e3, 0, 0, 20e3], names[5]: [0, 0, 25e3, 0],
-                                                names[10]: [0, 30e3, 0, 0]}, names)
+        pz = ID_PRESSURE_FRACTION * float(zmax.min())
+        sched = PressureSchedule.from_dict(tt, {names[0]: [pz, 0, 0, 2 * pz / 3], names[5]: [0, 0, 5 * pz / 6, 0],
+                                                names[10]: [0, pz, 0, 0]}, names)
         rec, log = idn.synthesize_recording(model, sched, S["id_duration"], parameters=HIDDEN, dt=2e-3)
         fit = idn.fit_parameters(model, [idn.Recording(rec, log, "multi-step")], fit=list(FITTED), dt=S["id_dt"],
                                  frame="fixed", time_offset=0.0, max_iter=S["id_max_iter"], progress=True,
@@ -386,10 +481,11 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
         mat_h = Material(HIDDEN["young_modulus"], robot.poisson_ratio, robot.density)
         lin_h = linearize(model, solve_equilibrium(model, mat_h).u, np.zeros(model.m), mat_h,
                           alpha=HIDDEN["alpha"], beta=HIDDEN["beta"])
-        runs = {}
+        runs, open_tr = {}, None
         for label, c in (("nominal_controller", ctrl), ("identified_controller", ctrl_id)):
             r = X.run_experiment(lin_h, c, "to-rest", "nonlinear", model=model, material=mat_h,
-                                 duration=S["pose_duration"], z_curled=zc)
+                                 duration=S["pose_duration"], z_curled=zc, open_loop=open_tr)
+            open_tr = r.open_trajectory  # the same open-loop run for both controllers
             runs[label] = r
         X.plot_experiment(runs["identified_controller"], out / "identified_to_rest.png",
                           title="to rest on the 'real' arm (hidden parameters), controller from the identified model")
@@ -399,7 +495,8 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
                 "closed_loop": {k: r.metrics for k, r in runs.items()},
                 "controller_identified": {k: v for k, v in ctrl_id.info.items() if isinstance(v, (int, float))}}
 
-    idr = cache.run("identification", {"hidden": HIDDEN, "fitted": FITTED, **{k: S[k] for k in ("id_duration", "id_dt", "id_max_iter")}},
+    idr = cache.run("identification", {"hidden": HIDDEN, "fitted": FITTED, "fraction": ID_PRESSURE_FRACTION,
+                                       **{k: S[k] for k in ("id_duration", "id_dt", "id_max_iter")}},
                     identification, deps=("reduction", "synthesis", "experiment_to-rest"))
 
     # ---- metrics and report
@@ -410,9 +507,15 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
         "mass_kg": model.total_mass(robot.density),
         "equilibrium_gravity": {"iterations": st["iterations"], "residual": st["residual"],
                                 "markers": {n: p.tolist() for n, p in zip(model.marker_names, st["markers"])}},
+        "robot": {"young_modulus_pa": robot.young_modulus, "poisson_ratio": robot.poisson_ratio,
+                  "density_kg_m3": robot.density, "rayleigh_alpha": robot.rayleigh_alpha,
+                  "rayleigh_beta": robot.rayleigh_beta, "max_pressure_pa": float(zmax.max()),
+                  "pressure_gain": float(np.max(model.cavity_gains))},
         "single_cavity_max_pressure": st["singles"],
+        "workspace": st["workspace"],
+        "tip_sag_m": float(np.asarray(model.marker_rest)[st["tip"]][2] - st["markers"][st["tip"]][2]),
         "modes_hz": freqs.tolist(), "modal_damping_ratio": zeta.tolist(),
-        "reduction": {"r": rom.r, "pod_vectors": rom.k, "n_snapshots": red["n_snapshots"],
+        "reduction": {"r": rom.r, "snapshot_amplitude_pa": snap_amp, "pod_vectors": rom.k, "n_snapshots": red["n_snapshots"],
                       "pod_rom_frequencies_hz": red["pod_rom_hz"].tolist(),
                       "energy_fraction": red["energy_5"], "sigma_fraction": red["sigma_5"],
                       "paper_sigma_fraction": 0.714, "singular_values": red["singular_values"][:40].tolist()},
@@ -426,10 +529,31 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
         "paper_table1": PAPER_TABLE1,
         "timings_s": cache.timings, "cached": cache.cached, "total_s": time.perf_counter() - t_all,
     }
+    _check_contract_keys(metrics)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
     (out / "index.md").write_text(_report(metrics, mesh))
     print(f"wrote {out}/index.md, {out}/metrics.json, figures, VTU series ({time.perf_counter() - t_all:.1f} s)")
     return metrics
+
+
+def _check_contract_keys(m):
+    """The keys of metrics.json that users' scripts read (docs: contract section 6): a loud error if one is missing."""
+    need = [("table1", t, k) for t in ("to_rest", "to_curled") for k in ("open_loop", "closed_loop",
+                                                                          "improvement_percent", "step_m")]
+    need += [("circle", k) for k in ("open_loop", "closed_loop", "radius_m", "center_offset_m")]
+    need += [("identification",)]
+    for path in need:
+        d = m
+        for k in path:
+            if not isinstance(d, dict) or k not in d:
+                raise SoftjaxError(f"reproduce: metrics.json lacks {'.'.join(path)}")
+            d = d[k]
+    for k in ("open_loop", "closed_loop"):
+        for t in ("to_rest", "to_curled"):
+            if not {"itae", "settling_time_s", "max_error_m"} <= set(m["table1"][t][k]):
+                raise SoftjaxError(f"reproduce: metrics.json table1.{t}.{k} lacks itae/settling_time_s/max_error_m")
+        if "max_error_m" not in m["circle"][k]:
+            raise SoftjaxError(f"reproduce: metrics.json circle.{k} lacks max_error_m")
 
 
 def _fmt(x, f="{:.3g}"):
@@ -441,77 +565,138 @@ def _report(m, mesh) -> str:
     c = m["controller"]
     idr = m["identification"]
     fit = idr["fit"]
+    rb = m["robot"]
+    ci = m["circle"]
+    singles = m["single_cavity_max_pressure"]
+    tr, tc = t1["to_rest"], t1["to_curled"]
+
+    def within(ours, paper):
+        return ours is not None and abs(ours - paper) <= 0.15 * paper
+
+    def pct(x):
+        return _fmt(x, "{:.1f} %")
+
     lines = [
         f"# softjax report — arm_{mesh}", "",
         f"{m['mesh']['nodes']} nodes, {m['mesh']['tets']} tets, {m['mesh']['free_dofs']} free DOFs; mass "
-        f"{m['mass_kg'] * 1e3:.1f} g. Lowest frequencies " + ", ".join(f"{f:.2f}" for f in m["modes_hz"]) + " Hz.",
+        f"{m['mass_kg'] * 1e3:.1f} g. Material (meshes/README.md): E = {rb['young_modulus_pa'] / 1e3:.0f} kPa, "
+        f"nu = {rb['poisson_ratio']}, rho = {rb['density_kg_m3']:.0f} kg/m^3, Rayleigh alpha = "
+        f"{rb['rayleigh_alpha']:.4g} 1/s, beta = {rb['rayleigh_beta']:.4g} s, max_pressure = "
+        f"{rb['max_pressure_pa'] / 1e3:.0f} kPa" + (f", cavity pressure_gain {rb['pressure_gain']:g}"
+                                                     if rb["pressure_gain"] != 1 else "") + ". Lowest frequencies "
+        + ", ".join(f"{f:.2f}" for f in m["modes_hz"]) + f" Hz; tip sag under gravity {m['tip_sag_m'] * 1e3:.2f} mm.",
         "", "![arm](fig3_arm.png)", "",
+        "## Regime: single cavities, curled pose, workspace", "",
+        "Each cavity alone at max_pressure (nonlinear statics, gravity on; one cavity per segment shown, the others "
+        "follow by symmetry — all 12 in metrics.json):", "",
+        "| cavity | tip moves (mm) | its segment bends (deg) | cavity volume | max principal stretch | Newton its |",
+        "|---|---|---|---|---|---|",
+    ]
+    for k, name in enumerate(list(singles)[::4][:3]):
+        r = singles[name]
+        lines.append(f"| {name} (segment {k + 1}) | {r['tip_displacement_norm_m'] * 1e3:.1f} | "
+                     f"{r['segment_bend_deg'][k]:.1f} | {r['cavity_volume_change']:+.0%} | "
+                     f"{r['max_principal_stretch']:.2f} | {r['iterations']} |")
+    lines += [
+        "", f"Curled pose of the experiments: tip {tc['step_m'] * 100:.1f} cm from the rest tip (the paper gives no "
+        "number; its Table I ITAE values suggest a step of tens of cm; ours is limited by the cavities' ballooning, "
+        "meshes/README.md). Circle: radius "
+        f"{ci['radius_m'] * 100:.1f} cm, centre {ci['center_offset_m'] * 100:.1f} cm from the rest tip towards the "
+        "curled side.", "", "![workspace](workspace.png)", "",
         "## Reduction (eqs. 13-16)", "",
-        f"{m['reduction']['n_snapshots']} velocity snapshots of the nonlinear model (each cavity stepped to 30 kPa, "
-        f"1 s); 5 POD vectors (r = 10) capture {100 * m['reduction']['energy_fraction']:.2f} % of sum sigma^2 and "
+        f"{m['reduction']['n_snapshots']} velocity snapshots of the nonlinear model (each cavity stepped to "
+        f"{m['reduction'].get('snapshot_amplitude_pa', 0) / 1e3:.0f} kPa); 5 POD vectors (r = 10) capture "
+        f"{100 * m['reduction']['energy_fraction']:.2f} % of sum sigma^2 and "
         f"{100 * m['reduction']['sigma_fraction']:.1f} % of sum sigma (paper: 71.4 % of the singular values).", "",
         "![POD](pod_singular_values.png)", "",
         "## Controller (eqs. 17-20)", "",
-        "The controller uses the ROM on the 5 lowest modes (r = 10): an invariant subspace, so the reduced and the "
-        "neglected states couple only through the actuation and the ROM's LQR gain is certified for the full order "
-        "at a moderate input weight. The POD ROM (above) shares the first modes but its span is not invariant; the "
-        "certificate then admits only a much weaker gain (input weight "
-        f"{m['controller_pod']['input_weight']:g}): on the linear full-order plant it improves ITAE by "
-        f"{_fmt(m['pod_linear']['to-rest']['improvement_percent']['itae'], '{:.1f} %')} (to rest) and "
-        f"{_fmt(m['pod_linear']['to-curled']['improvement_percent']['itae'], '{:.1f} %')} (to curled), the modal "
-        f"one by {_fmt(m['modal_linear']['to-rest']['improvement_percent']['itae'], '{:.1f} %')} and "
-        f"{_fmt(m['modal_linear']['to-curled']['improvement_percent']['itae'], '{:.1f} %')}.", "",
+        "The controller uses the ROM on the 5 lowest modes (r = 10), linearized once at the straight rest pose as in "
+        "the paper: an invariant subspace, so the reduced and the neglected states couple only through the "
+        "actuation and the ROM's LQR gain is certified for the full order at a moderate input weight. The POD ROM "
+        f"(above) admits only a weaker certified gain (input weight {m['controller_pod']['input_weight']:g}): on the "
+        f"linear full-order plant it improves ITAE by {pct(m['pod_linear']['to-rest']['improvement_percent']['itae'])} "
+        f"(to rest) and {pct(m['pod_linear']['to-curled']['improvement_percent']['itae'])} (to curled), the modal one "
+        f"by {pct(m['modal_linear']['to-rest']['improvement_percent']['itae'])} and "
+        f"{pct(m['modal_linear']['to-curled']['improvement_percent']['itae'])}.", "",
         f"Energy coupling e = {c['e']:.3g}; open-loop energy decay bound {c['open_loop_rate']:.3f} 1/s; certified "
         f"full-order decay rate {c['certified_rate']:.3f} 1/s (LMI margin {c['certificate_margin']:.2e}) for the ROM's "
         f"LQR gain (input weight {c['input_weight']:g}); ROM decay {c['rom_open_loop_rate']:.3f} -> "
         f"{c['rom_closed_loop_rate']:.3f} 1/s. Independent check: rightmost full-order closed-loop eigenvalue "
         f"Re = {c['rightmost_full_order_real']:.3f} 1/s; sampled plant + observer + controller loop max |z| = "
-        f"{c['sampled_loop_max_abs_eig']:.5f}. Synthesis {c['seconds_total']:.1f} s.", "",
+        f"{c['sampled_loop_max_abs_eig']:.5f}. The synthesis stage took {m['timings_s'].get('synthesis', 0):.1f} s "
+        f"(LMIs and gain {c['seconds_total']:.1f} s, the rest: the linear-plant runs above).", "",
         "## Table I — closed vs open loop on the nonlinear full-order plant", "",
-        "ITAE = ∫ t |e(t)| dt of the tip error norm (mm s², ours; the paper's units are not stated), 3 % settling "
-        "time (s). Paper values (SOFA simulation) beside ours.", "",
+        "ITAE = ∫ t |e(t)| dt of the tip error norm in mm s² (the paper does not state its unit), 3 % settling "
+        "time in s. Paper values (SOFA simulation) beside ours.", "",
         "| | to rest (ours) | to rest (paper) | to curled (ours) | to curled (paper) |",
         "|---|---|---|---|---|",
     ]
+
     def row(label, key, sub, scale, fmt, pk):
-        a = t1["to_rest"][key][sub] if key else None
-        b = t1["to_curled"][key][sub] if key else None
+        a = t1["to_rest"][key][sub]
+        b = t1["to_curled"][key][sub]
         return (f"| {label} | {_fmt(None if a is None else a * scale, fmt)} | {P['to_rest'][pk]} | "
                 f"{_fmt(None if b is None else b * scale, fmt)} | {P['to_curled'][pk]} |")
+
     lines += [
-        row("ITAE open loop", "open_loop", "itae", 1e6, "{:.4g}", "itae_open"),
-        row("ITAE closed loop", "closed_loop", "itae", 1e6, "{:.4g}", "itae_closed"),
-        f"| ITAE difference | {_fmt(t1['to_rest']['improvement_percent']['itae'], '{:.2f} %')} | "
-        f"{P['to_rest']['itae_pct']} % | {_fmt(t1['to_curled']['improvement_percent']['itae'], '{:.2f} %')} | "
-        f"{P['to_curled']['itae_pct']} % |",
+        row("ITAE open loop (mm s²)", "open_loop", "itae", 1e3, "{:.4g}", "itae_open"),
+        row("ITAE closed loop (mm s²)", "closed_loop", "itae", 1e3, "{:.4g}", "itae_closed"),
+        f"| ITAE difference | {pct(tr['improvement_percent']['itae'])} | {P['to_rest']['itae_pct']} % | "
+        f"{pct(tc['improvement_percent']['itae'])} | {P['to_curled']['itae_pct']} % |",
         row("3 % settling open loop (s)", "open_loop", "settling_time_s", 1, "{:.2f}", "ts_open"),
         row("3 % settling closed loop (s)", "closed_loop", "settling_time_s", 1, "{:.2f}", "ts_closed"),
-        f"| settling difference | {_fmt(t1['to_rest']['improvement_percent']['settling_time'], '{:.2f} %')} | "
-        f"{P['to_rest']['ts_pct']} % | {_fmt(t1['to_curled']['improvement_percent']['settling_time'], '{:.2f} %')} | "
-        f"{P['to_curled']['ts_pct']} % |",
-        "", f"Step sizes: {t1['to_rest']['step_m'] * 1e3:.2f} mm (to rest), {t1['to_curled']['step_m'] * 1e3:.2f} mm "
-        f"(to curled); pressures saturated to [0, max] — saturated samples {100 * t1['to_rest']['saturated_fraction']:.0f} % "
-        f"/ {100 * t1['to_curled']['saturated_fraction']:.0f} %.", "",
+        f"| settling difference | {pct(tr['improvement_percent']['settling_time'])} | {P['to_rest']['ts_pct']} % | "
+        f"{pct(tc['improvement_percent']['settling_time'])} | {P['to_curled']['ts_pct']} % |",
+        "", f"Step sizes: {tr['step_m'] * 100:.1f} cm (to rest), {tc['step_m'] * 100:.1f} cm (to curled); pressures "
+        f"saturated to [0, max_pressure] — saturated samples {100 * tr['saturated_fraction']:.0f} % / "
+        f"{100 * tc['saturated_fraction']:.0f} %.", "",
+    ]
+    ok_r = within(tr["open_loop"]["settling_time_s"], P["to_rest"]["ts_open"])
+    ok_c = within(tc["open_loop"]["settling_time_s"], P["to_curled"]["ts_open"])
+    lines += [
+        "What this shows: the open-loop settling times, to which the Rayleigh damping was calibrated "
+        "(meshes/README.md), are " + ("within" if ok_r else "outside") + " ±15 % of the paper's 6.53 s (to rest) and "
+        + ("within" if ok_c else "outside") + " ±15 % of its 3.52 s (to curled). "
+        + ("The controller, linearized at rest, helps less for the step to the curled pose than for the step to "
+           "rest (ITAE), as in the paper. " if (tr["improvement_percent"]["itae"] or 0) >
+           (tc["improvement_percent"]["itae"] or 0) else
+           "Unlike the paper, the controller linearized at rest helps as much or more on the step to the curled "
+           "pose as on the step to rest (ITAE). ")
+        + "Improvements below the paper's are marked by the numbers themselves; nothing here is tuned per task.", "",
         "![to rest](fig7_to_rest.png)", "", "![to curled](fig8_to_curled.png)", "",
         "![open loop](fig4_5_open_loop.png)", "",
         "## Circle tracking (Fig. 9)", "",
-        f"Radius {m['circle']['radius_m'] * 1e3:.2f} mm, period {m['circle']['period_s']:.1f} s. Max tip error after the "
-        f"ramp-in: open loop {m['circle']['open_loop']['max_error_m'] * 1e3:.3f} mm, closed loop "
-        f"{m['circle']['closed_loop']['max_error_m'] * 1e3:.3f} mm (paper: 11.75 mm on a larger circle); ITAE "
-        f"{m['circle']['open_loop']['itae'] * 1e6:.4g} -> {m['circle']['closed_loop']['itae'] * 1e6:.4g} mm s².", "",
+        f"Horizontal circle of radius {ci['radius_m'] * 100:.1f} cm, centre {ci['center_offset_m'] * 100:.1f} cm from "
+        f"the rest tip towards the curled side, period {ci['period_s']:.1f} s (one period of spiral-in from the rest "
+        "tip, then tracking); feedforward from inverse statics on the linearization at rest (open loop = "
+        "feedforward). Max horizontal tip error after the ramp-in:", "",
+        "| | open loop | closed loop | paper (closed loop, simulation) |", "|---|---|---|---|",
+        f"| max error (cm) | {ci['open_loop']['max_error_m'] * 100:.2f} | {ci['closed_loop']['max_error_m'] * 100:.2f} "
+        f"| {PAPER_CIRCLE_MAX_ERROR_M * 100:.3f} |",
+        f"| ITAE (mm s²) | {ci['open_loop']['itae'] * 1e3:.4g} | {ci['closed_loop']['itae'] * 1e3:.4g} | — |", "",
+        ("The feedback reduces the tracking error of the linear feedforward"
+         if ci["closed_loop"]["max_error_m"] < ci["open_loop"]["max_error_m"] else
+         "The feedback does not reduce the max error of the linear feedforward here")
+        + (" and meets the paper's 1.175 cm." if ci["closed_loop"]["max_error_m"] <= PAPER_CIRCLE_MAX_ERROR_M else
+           "; it stays above the paper's 1.175 cm: a single linearization at rest mispredicts the gain this far "
+           "from rest (the feedforward and the observer share that model)."), "",
         "![circle](fig9_circle.png)", "",
         "## Identification demo", "",
-        "A synthetic 120 Hz recording (0.2 mm noise, gaps) of an arm whose parameters are hidden from the fit; fit of "
-        "beta and E by L-BFGS through the differentiable linear simulator, starting from the nominal TOML values "
-        "(alpha held at its nominal value: a single multi-step recording does not separate alpha from beta).",
+        "A synthetic 120 Hz recording (0.2 mm noise, gaps) of an arm whose parameters are hidden from the fit "
+        "(pressure steps at a moderate fraction of max_pressure, where the linearization about rest that the fit "
+        "uses is accurate); fit of beta and E by L-BFGS through the differentiable reduced model, starting from the "
+        "nominal TOML values (alpha held: a single multi-step recording does not separate alpha from beta).",
         "", "| | nominal (start) | hidden truth | identified ± std |", "|---|---|---|---|",
-        *[f"| {k} | {idr['nominal'][k]:.4g} | {idr['hidden'][k]:.4g} | {fit[k]:.4g} ± {fit['std'].get(k, float('nan')):.2g} |"
+        *[f"| {k} | {idr['nominal'][k]:.4g} | {idr['hidden'][k]:.4g} | "
+          + (f"{fit[k]:.4g} ± {fit['std'][k]:.2g}" if np.isfinite(fit["std"].get(k, float("nan"))) else
+             f"{fit[k]:.4g} (fixed)") + " |"
           for k in ("alpha", "beta", "young_modulus") if k in fit],
         "", f"RMSE {fit['rmse_m'] * 1e3:.3f} mm, {fit['iterations']} iterations, {fit['seconds']:.0f} s. Closed loop "
-        "to rest on the 'real' arm:", "",
+        "to rest on the 'real' arm (same open-loop run for both):", "",
         "| controller | ITAE (mm s²) | 3 % settling (s) | ITAE improvement |", "|---|---|---|---|",
-        *[f"| {k.replace('_', ' ')} | {r['closed_loop']['itae'] * 1e6:.4g} | {_fmt(r['closed_loop']['settling_time_s'], '{:.2f}')} | "
-          f"{_fmt(r['improvement_percent']['itae'], '{:.1f} %')} |" for k, r in idr["closed_loop"].items()],
+        *[f"| {k.replace('_', ' ')} | {r['closed_loop']['itae'] * 1e3:.4g} | "
+          f"{_fmt(r['closed_loop']['settling_time_s'], '{:.2f}')} | {pct(r['improvement_percent']['itae'])} |"
+          for k, r in idr["closed_loop"].items()],
         "", "![fit](identification_fit.png)", "", "![identified](identified_to_rest.png)", "",
         "## Run time (2-core VM unless stated)", "",
         "| stage | s when computed | from cache in this run |", "|---|---|---|",

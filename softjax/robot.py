@@ -23,6 +23,7 @@ class Actuator:
     name: str
     surface: str
     max_pressure: float  # Pa
+    pressure_gain: float = 1.0  # load = pressure_gain * z * dV/dq (mesh-surrogate calibration; 1 = faithful geometry)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,7 +193,10 @@ def robot_from_dict(data: dict, path: Path | None = None) -> Robot:
             raise RobotConfigError(f"{w} ({name}).max_pressure must be > 0 Pa, got {pmax}")
         if pmax > 1e7:
             raise RobotConfigError(f"{w} ({name}).max_pressure = {pmax} Pa is implausible (Pa expected)")
-        actuators.append(Actuator(name, surface, pmax))
+        gain = _get(act, "pressure_gain", w, float, 1.0)
+        if not (0.0 < gain < 100.0):
+            raise RobotConfigError(f"{w} ({name}).pressure_gain must be in (0, 100), got {gain}")
+        actuators.append(Actuator(name, surface, pmax, gain))
     names = [a.name for a in actuators]
     if len(set(names)) != len(names):
         raise RobotConfigError(f"{where}: duplicate actuator names {names}")

@@ -69,3 +69,16 @@ def arm_model(arm_robot):
 @pytest.fixture(scope="session")
 def arm_gravity(arm_model):
     return sj.solve_equilibrium(arm_model)
+
+
+@pytest.fixture(scope="session")
+def arm_ctrl(arm_robot, arm_model, arm_gravity):
+    """Linearization at rest, the ROM on the 5 lowest modes and its certified controller (arm_coarse)."""
+    from softjax import control as C
+    from softjax.rom import reduce_linearization
+
+    lin = sj.linearize(arm_model, arm_gravity.u)
+    _, V = sj.lowest_modes(lin.K, lin.M, k=5)
+    rom = reduce_linearization(lin, V, 10)
+    ctrl = C.synthesize(lin, rom, z_max=arm_robot.max_pressures, verbose=False)
+    return lin, rom, ctrl

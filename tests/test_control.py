@@ -166,23 +166,16 @@ def test_errors_name_the_cause(small):
 
 
 # ------------------------------------------------------------------------------------------------ the arm
-@pytest.fixture(scope="module")
-def arm_ctrl(arm_model, arm_gravity, tmp_path_factory):
-    lin = sj.linearize(arm_model, arm_gravity.u)
-    _, V = sj.lowest_modes(lin.K, lin.M, k=5)
-    rom = reduce_linearization(lin, V, 10)
-    ctrl = C.synthesize(lin, rom, verbose=False)
-    return lin, rom, ctrl
 
 
-def test_inverse_statics_reaches_target(arm_model, arm_ctrl):
+def test_inverse_statics_reaches_target(arm_robot, arm_model, arm_ctrl):
     lin, _, ctrl = arm_ctrl
-    target = X.curled_target(lin)
-    z, p, info = X.inverse_statics(lin, target, model=arm_model, material=sj.Material(4.5e5, 0.45, 1070.0),
-                                   gravity=np.array([0.0, 0.0, -9.81]), z_max=ctrl.z_max)
+    target = X.curled_target(lin, z_max=ctrl.z_max, fraction=0.5)
+    z, p, info = X.inverse_statics(lin, target, model=arm_model, gravity=np.asarray(arm_robot.gravity),
+                                   z_max=ctrl.z_max)
     assert np.all(z >= 0) and np.all(z <= ctrl.z_max)
     assert info["error_m"] < 2e-5 and np.linalg.norm(p - target) < 2e-5
-    assert np.linalg.norm(target - np.asarray(lin.markers_q0).reshape(-1, 3)[-1]) > 1e-3  # a real move
+    assert np.linalg.norm(target - np.asarray(lin.markers_q0).reshape(-1, 3)[-1]) > 0.03  # centimetres
 
 
 @pytest.mark.parametrize("task", ["to-rest", "to-curled"])
@@ -192,7 +185,9 @@ def test_closed_loop_beats_open_loop_on_arm_linear(arm_ctrl, task):
     m = res.metrics
     assert m["closed_loop"]["itae"] < 0.5 * m["open_loop"]["itae"]
     assert m["closed_loop"]["settling_time_s"] is not None
-    assert m["closed_loop"]["settling_time_s"] < 0.6 * m["open_loop"]["settling_time_s"]
+    # the lightly damped arm (first-mode damping ratio 1.4 %) may not settle open loop within the run at all
+    ts_open = m["open_loop"]["settling_time_s"]
+    assert ts_open is None or m["closed_loop"]["settling_time_s"] < 0.6 * ts_open
     # saturation respected at every sample
     assert res.closed_pressures.min() >= 0 and np.all(res.closed_pressures <= ctrl.z_max[None, :])
     assert m["pressure_max_pa"] <= ctrl.z_max.max()
@@ -232,8 +227,7 @@ def test_synthesize_and_experiment_cli(arm_ctrl, tmp_path, capsys):
 @pytest.mark.parametrize("task", ["to-rest", "to-curled"])
 def test_closed_loop_beats_open_loop_on_arm_nonlinear(arm_model, arm_ctrl, task):
     lin, rom, ctrl = arm_ctrl
-    res = X.run_experiment(lin, ctrl, task, "nonlinear", model=arm_model, material=sj.Material(4.5e5, 0.45, 1070.0),
-                           duration=8.0)
+    res = X.run_experiment(lin, ctrl, task, "nonlinear", model=arm_model, duration=8.0)
     m = res.metrics
     assert m["closed_loop"]["itae"] < 0.5 * m["open_loop"]["itae"]
     assert m["closed_loop"]["settling_time_s"] < 0.6 * m["open_loop"]["settling_time_s"]

@@ -107,11 +107,15 @@ def test_robot_toml(tmp_path):
     assert d["mesh"] == {"file": "arm.msh", "units": "m"}
     assert d["boundary"]["fixed"] == "base"
     assert [a["surface"] for a in d["actuator"]] == [f"cavity_{n}" for n in range(1, 13)]
-    assert all(a["max_pressure"] == 40e3 for a in d["actuator"])
+    assert all(a["max_pressure"] == 200e3 and "pressure_gain" not in a for a in d["actuator"])
     assert {m["name"]: tuple(m["position"]) for m in d["marker"]} == meshing.marker_positions()
     for stem in ("arm_coarse", "arm_paper"):
-        shipped = tomllib.loads((MESHES / f"{stem}.toml").read_text())
-        assert shipped["mesh"]["file"] == f"{stem}.msh"
+        shipped = (MESHES / f"{stem}.toml").read_text()
+        assert tomllib.loads(shipped)["mesh"]["file"] == f"{stem}.msh"
+        # the shipped TOMLs are what the generator writes with the calibration of their preset
+        gen = tmp_path / f"{stem}.toml"
+        meshing.write_robot_toml(gen, f"{stem}.msh", preset=stem.split("_")[1])
+        assert gen.read_text() == shipped
 
 
 def test_faceted_geometry():

@@ -113,7 +113,7 @@ def test_nonlinear_rollout_matches_simulator_and_gradients(arm_model, arm_robot,
 
 @pytest.fixture(scope="module")
 def reduced(arm_model):
-    return sj.ReducedRollout(arm_model, 0.01, n_modes=16)
+    return sj.ReducedRollout(arm_model, 0.01, n_modes=24)
 
 
 def test_reduced_rollout_is_exact_in_statics_and_converges_to_the_full_order_model(setup, reduced, arm_model):

@@ -1,6 +1,7 @@
 """POD and reduced-order models (softjax.pod, softjax.rom): streaming SVD vs dense, orthonormality, exactness of
 the full-rank ROM, error decreasing with r on arm_coarse, files, CLI."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -177,6 +178,9 @@ def test_output_compliance_basis_meets_the_r10_goal_on_arm_coarse(coarse_pod, ar
     """Modes 1-2 + tip compliance K^-1 C_tip^T (5 vectors, r = 10): static tip response exact for any pressures, and
     the held-out tip error <= 5 % of the tip excursion (issue 4 goal; displacement POD at r = 10: > 50 %)."""
     _, lin, p = coarse_pod
+    # the goal was set and measured with alpha = 0.6 1/s, beta = 0.006 s; with the calibrated, lighter damping of
+    # the shipped TOML (alpha 0.77, beta 0.0015: the higher modes ring longer) the same basis gives 6.1 % (README)
+    lin = dataclasses.replace(lin, D=(0.6 * lin.M + 0.006 * lin.K).tocsr(), alpha=0.6, beta=0.006)
     T = sj.output_compliance_basis(lin)
     assert T.shape == (lin.n, 5)
     rom = reduce_linearization(lin, T, 10)

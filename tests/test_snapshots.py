@@ -63,7 +63,7 @@ def reference(arm_model, tmp_path_factory):
     return path, data
 
 
-def _same_snapshots(path, ref, rtol=1e-9):
+def _same_snapshots(path, ref, rtol=5e-9):  # round-off of two paths over 50 steps: up to 2e-9 measured
     with sn.SnapshotFile(path) as f:
         assert f.complete
         for q, r in ref.items():
