@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -39,9 +44,10 @@ assert ev.real.max() <= -ctrl.info["certified_rate"]
 # %%
 res = experiments.run_experiment(lin, ctrl, "to-rest", "linear", duration=6.0)
 m = res.metrics
-print("ITAE %.3g -> %.3g m s^2 (%.1f %%), settling %.2f -> %.2f s" % (
-    m["open_loop"]["itae"], m["closed_loop"]["itae"], m["improvement_percent"]["itae"],
-    m["open_loop"]["settling_time_s"], m["closed_loop"]["settling_time_s"]))
+ts = ["not within the run" if x is None else "%.2f s" % x
+      for x in (m["open_loop"]["settling_time_s"], m["closed_loop"]["settling_time_s"])]
+print("ITAE %.3g -> %.3g m s^2 (%.1f %%), 3 %% settling %s -> %s" % (
+    m["open_loop"]["itae"], m["closed_loop"]["itae"], m["improvement_percent"]["itae"], *ts))
 t = res.times
 plt.plot(t, np.linalg.norm(res.open_tip - res.reference, axis=1) * 1e3, "--", label="open loop")
 plt.plot(t, np.linalg.norm(res.closed_tip - res.reference, axis=1) * 1e3, label="closed loop")

@@ -829,8 +829,8 @@ def _f(x: float) -> str:
 #: max_pressure 200 kPa; Rayleigh damping calibrated to the paper's open-loop settling times on each mesh; the
 #: faceted coarse mesh's pressure_gain calibrated to arm_paper's single-cavity response (scripts/calibrate_arm.py)
 CALIBRATION = {
-    "paper": {"young_modulus": 983000.0, "poisson_ratio": 0.45, "density": 1080.0, "rayleigh_alpha": 0.85,
-              "rayleigh_beta": 0.00098, "max_pressure": 200e3, "pressure_gain": 1.0},
+    "paper": {"young_modulus": 983000.0, "poisson_ratio": 0.45, "density": 1080.0, "rayleigh_alpha": 0.228,
+              "rayleigh_beta": 0.001125, "max_pressure": 200e3, "pressure_gain": 1.0},
     "coarse": {"young_modulus": 983000.0, "poisson_ratio": 0.45, "density": 1080.0, "rayleigh_alpha": 0.063,
                "rayleigh_beta": 0.00163, "max_pressure": 200e3, "pressure_gain": 2.28},
 }
