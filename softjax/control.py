@@ -526,7 +526,7 @@ def synthesize(lin, rom, *, dt: float = 0.01, e: float | None = None, rate_fract
     ``rate_fraction``: certified decay rate as a fraction of the open-loop bound g_ol (0 < f < 1).
     ``z_max``: pressure limits (Pa) for saturation and the LQR input scale (default: 40 kPa).
     ``position_scale`` (m): the LQR's marker-error scale (Bryson), default a quarter of the largest static tip
-    motion one cavity gives at its z_max on this linearization (1 cm on the shipped arm), so the weights follow
+    motion one cavity gives at its z_max on this linearization (6.7 mm on arm_coarse), so the weights follow
     the robot's workspace rather than a fixed length."""
     t_all = time.perf_counter()
     if rom.projection != "galerkin":
