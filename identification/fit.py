@@ -130,6 +130,10 @@ def _signature(recs, settings) -> str:
     return h.hexdigest()[:16]
 
 
+class _NoDecrease(SoftjaxError):
+    """The line search found no decrease of the loss: the optimizer stops (fit reported not converged)."""
+
+
 def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = None, dt: float = 0.01,
                    integrator: str = "trapezoidal", simulator: str = "reduced", frame: str = "auto",
                    time_offset="auto", fit_time_offset: bool | None = None, max_offset: float = 0.5,
@@ -440,7 +444,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                 return th, state, v, g
             t = 0.5 * (lo_t + hi_t) if np.isfinite(hi_t) else 2.0 * t
         if best is None or best[1] > value:
-            raise SoftjaxError(f"the line search found no decrease of the loss from {value * L0:.6g} mm^2")
+            raise _NoDecrease(f"the line search found no decrease of the loss from {value * L0:.6g} mm^2")
         return best[0], state, best[1], best[2]
 
     settings = (tuple(fit), dt, integrator, simulator, frame, str(offs), fit_time_offset, optimizer, tuple(
@@ -477,6 +481,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     converged = False
     it = it0
     small = 0
+    stopped = ""  # why the optimizer stopped early (a line search without decrease), if it did
     rounds = []  # (round, iterations, parameters at its end)
 
     def save_checkpoint():
@@ -493,8 +498,13 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
         value, grad = evaluate(theta, basis[0])  # the loss changes with the basis: re-evaluate at each round start
         while it < max_iter:
             it += 1
-            with jax.numpy_dtype_promotion("standard"):  # optax's L-BFGS mixes int32/int64 counters under x64
-                new, state, new_value, grad = _step(theta, state, basis[0], value, grad)
+            try:
+                with jax.numpy_dtype_promotion("standard"):  # optax's L-BFGS mixes int32/int64 counters under x64
+                    new, state, new_value, grad = _step(theta, state, basis[0], value, grad)
+            except _NoDecrease as e:  # stalled: end the fit here, reported as not converged
+                stopped = str(e)
+                history.append({"iteration": it, "round": rnd, "stopped": stopped})
+                break
             if not np.isfinite(new_value):
                 raise SoftjaxError(f"loss became non-finite at iteration {it} (parameters "
                                    f"{ {k: float(v) for k, v in phys_of(to_theta(new)).items()} })")
@@ -521,13 +531,13 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
             round_done = False
         rounds.append({"round": rnd, "iterations": it, **{k: cur[k] for k in fit}})
         if not reduced:
-            converged = round_done
+            converged = round_done and not stopped
             break
         moved = ref is None or max(abs(cur[k] / ref[k] - 1) for k in fit) > round_rtol
         if round_done and not moved:
             converged = True
             break
-        if it >= max_iter or rnd >= max_rounds or at_bounds:
+        if it >= max_iter or rnd >= max_rounds or at_bounds or stopped:
             converged = False
             break
         # next round: the reduced basis at the current estimate, a fresh L-BFGS memory
