@@ -85,21 +85,15 @@ from pathlib import Path
 
 
 def _configure_cpu_pool():
-    """Before JAX's backend starts: make sure the XLA:CPU thread pool has a worker left when every forced host
-    device sits in a host callback (see the module docstring). Returns the pool size if known."""
-    try:
-        from jax._src import xla_bridge
-
-        started = xla_bridge.backends_are_initialized()
-    except Exception:  # pragma: no cover - private API moved
-        started = True
+    """Make sure the XLA:CPU thread pool has a worker left when every forced host device sits in a host callback
+    (see the module docstring), through PJRT_NPROC, which XLA reads when its CPU backend starts: it takes effect
+    only if this module is imported before JAX's first computation (JAX has no public way to ask whether its
+    backend has started; the device check in :func:`_local_mesh` then still guards). Returns the pool size."""
     try:
         cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
         cpus = os.cpu_count() or 1
     env = os.environ.get("PJRT_NPROC") or os.environ.get("NPROC")
-    if started:
-        return None
     if env:
         return int(env) if env.isdigit() else None
     m = re.search(r"--xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", ""))
