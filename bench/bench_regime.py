@@ -50,7 +50,7 @@ def run(mesh, steps, setting):
     return {"setting": setting, "steps_per_s": steps / sec, "seconds": sec,
             "newton_per_step": float(np.mean(tr.newton_iterations[1:])),
             "newton_max": int(np.max(tr.newton_iterations)),
-            "refactorizations_per_step": tr.refactorizations / steps, "substep_retries": int(sim._substeps),
+            "refactorizations_per_step": tr.refactorizations / steps, "substep_retries": int(tr.substep_retries),
             "tip_motion_m": float(np.linalg.norm(tr.markers[-1, tip] - tr.markers[0, tip])),
             "max_pressure_pa": float(z.max())}
 

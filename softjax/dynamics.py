@@ -14,8 +14,8 @@ linearization, eq. 5, and of the contract). The nonlinear solver is a modified N
 iteration matrix S = M + g1 h D + b1 h^2 K factorized at q0 and refactorized at the current state only when
 convergence slows; convergence is checked every step. A step that fails (an inverted element, no convergence) is
 retried with S refactorized at the step's start, then as 1, 2, 4, 8, 16 backward-Euler substeps (the pressures
-held; L-stable and independent of the huge acceleration right after a sudden release of ballooned cavities); if that fails too, :class:`ConvergenceError`
-names the time and the pressure.
+held; L-stable and independent of the huge acceleration right after a sudden release of ballooned cavities); if
+that fails too, :class:`ConvergenceError` names the time and the pressure.
 Step convergence: ||R|| <= rtol * max(||f_g||, ||M a + D v||, ||F_int - H^T z||) with rtol = 1e-5, or the last
 displacement correction max|du| <= utol (default 1e-6 of the bounding-box diagonal, 3.5e-7 m
 on the arm) from a residual already within 1e3 rtol (then no further
@@ -91,6 +91,7 @@ class Trajectory:
     newton_iterations: np.ndarray | None = None
     refactorizations: int = 0
     seconds: float = 0.0
+    substep_retries: int = 0  # nonlinear steps that needed the backward-Euler substeps
 
     @property
     def tip(self) -> np.ndarray:
@@ -327,16 +328,13 @@ class NonlinearSimulator:
 
     def _refactor(self, u, z):
         K = self.model.pattern.symmetric_csc(self.model.tangent_values(jnp.asarray(u), self.material, jnp.asarray(z)))
-        self._K_last = K
         S = self._Mg.tocsc() + self._c_k * K
         self.S = self._solver.factorize(S)
 
-    def _matrices(self, h, coeffs):
-        """(Mg, S) for step size h: Mg = M + g1 h D, S = Mg + b1 h^2 K (K of the last refactorization)."""
+    def _matrices(self, h, coeffs, K):
+        """(Mg, S) for step size h and the integrator ``coeffs``: Mg = M + g1 h D, S = Mg + b1 h^2 K."""
         b0, b1, g0, g1 = coeffs
         Mg = (self.M + (g1 * h) * self.D).tocsr()
-        K = getattr(self, "_K_last", None)
-        K = self.K0 if K is None else K
         return Mg, self._solver.factorize((Mg + (b1 * h * h) * K).tocsc())
 
     def _step(self, u, v, a, z1, h, since_refac, *, allow_refresh=True, mats=None, coeffs=None):
@@ -407,13 +405,11 @@ class NonlinearSimulator:
         past a step the trapezoidal rule could not take (one O(h^2) local error)."""
         hs = h / n_sub
         its, refacs = 0, 0
-        self._substeps += 1
         be = INTEGRATORS["backward-euler"]
         for _ in range(n_sub):
             K = self.model.pattern.symmetric_csc(self.model.tangent_values(jnp.asarray(u), self.material,
                                                                            jnp.asarray(z1)))
-            self._K_last = K
-            mats = self._matrices(hs, be)
+            mats = self._matrices(hs, be, K)
             refacs += 1
             ok, it, _, (u, v, a), cause, _ = self._step(u, v, a, z1, hs, 0, allow_refresh=False, mats=mats,
                                                         coeffs=be)
@@ -452,7 +448,7 @@ class NonlinearSimulator:
         iters = np.zeros(nsteps + 1, dtype=np.int32)
         keep, refac, since_refac = [], 0, 0
         bar = _progress(nsteps, progress, "nonlinear")
-        self._substeps = 0
+        retries = 0
         for k in range(1, nsteps + 1):
             if feedback is not None:
                 Z[k] = np.asarray(feedback(times[k - 1], Y[k - 1]), dtype=np.float64)
@@ -471,6 +467,7 @@ class NonlinearSimulator:
                 it += it2
                 refac += r2
                 n_sub = 1
+                retries += 0 if ok else 1
                 while not ok and n_sub <= 16:
                     ok, it2, r2, (u1, v1, a1), cause = self._substeps_run(u, v, a, z1, h, n_sub)
                     it += it2
@@ -481,9 +478,9 @@ class NonlinearSimulator:
                     partial = Trajectory(times[:k], Y[:k], list(model.marker_names), "nonlinear", self.integrator,
                                          h, newton_iterations=iters[:k], refactorizations=refac)
                     err = ElementInversionError if "inversion" in cause else ConvergenceError
-                    raise err(f"nonlinear step did not converge at t = {times[k]:.6g} s: {cause} (dt = {h:g} s, "
-                              f"also with the tangent refreshed and backward-Euler substeps; max pressure {z1.max() / 1e3:.4g} "
-                              f"kPa: a load beyond the model's limit?)", partial)
+                    raise err(f"nonlinear step did not converge at t = {times[k]:.6g} s: {cause} (dt = {h:g} s, also "
+                              f"with the tangent refreshed and backward-Euler substeps; max pressure "
+                              f"{z1.max() / 1e3:.4g} kPa: a load beyond the model's limit?)", partial)
                 self._refactor(u1, z1)  # the original step size again from here on
                 refac += 1
             iters[k] = it
@@ -509,4 +506,5 @@ class NonlinearSimulator:
             states_v=np.array([s[2] for s in keep]) if keep else None,
             state_times=np.array([s[0] for s in keep]) if keep else None,
             newton_iterations=iters, refactorizations=refac, seconds=time.perf_counter() - t_start,
+            substep_retries=retries,
         )

@@ -226,11 +226,11 @@ def solve_equilibrium(
 
 def _volume_growth(model: FEModel, u):
     """(name, relative volume change) of the most inflated cavity at ``u``, or None without cavities."""
+    from .kinematics import cavity_volume_change
+
     if not model.m:
         return None
-    v0 = np.asarray(model.cavity_volumes(jnp.zeros(model.n)))
-    v = np.asarray(model.cavity_volumes(jnp.asarray(u)))
-    g = v / v0 - 1.0
+    g = cavity_volume_change(model, jnp.asarray(u))
     i = int(np.argmax(g))
     return model.cavity_names[i], float(g[i])
 

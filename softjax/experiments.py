@@ -17,7 +17,8 @@ import numpy as np
 
 from .errors import SoftjaxError
 
-__all__ = ["inverse_statics", "tracking_metrics", "curled_target", "curled_pressures", "curl_direction", "ExperimentResult", "run_experiment", "plot_experiment",
+__all__ = ["inverse_statics", "tracking_metrics", "curled_target", "curled_pressures", "curl_direction",
+           "ExperimentResult", "run_experiment", "plot_experiment",
            "TASKS", "PLANTS"]
 
 TASKS = ("to-rest", "to-curled", "circle")
@@ -52,7 +53,7 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
     from scipy.optimize import lsq_linear
 
     m = lin.H.shape[0]
-    z_max = np.full(m, 40e3) if z_max is None else np.broadcast_to(np.asarray(z_max, dtype=np.float64), (m,))
+    z_max = _zmax(lin, z_max)
     target = np.asarray(target, dtype=np.float64).reshape(3)
     if not np.all(np.isfinite(target)):
         raise SoftjaxError(f"inverse statics: target {target} is not finite")
@@ -119,7 +120,8 @@ def curl_direction(lin, *, z_max=None, azimuth_deg: float = 45.0) -> np.ndarray:
     a = np.deg2rad(azimuth_deg)
     best = None
     for sgn in (1.0, -1.0):
-        u = np.array([np.cos(sgn * a) * d0[0] - np.sin(sgn * a) * d0[1], np.sin(sgn * a) * d0[0] + np.cos(sgn * a) * d0[1]])
+        c, sn = np.cos(sgn * a), np.sin(sgn * a)
+        u = np.array([c * d0[0] - sn * d0[1], sn * d0[0] + c * d0[1]])
         score = float(np.sum(np.clip(lat.T @ u, 0, None)))
         if best is None or score > best[0] + 1e-12 * abs(score):
             best = (score, u)
@@ -188,9 +190,7 @@ def _valve(command, tau, h, z_init):
 
 
 def _n_times(duration, dt):
-    from .dynamics import _steps
-
-    return _steps(duration, dt) + 1
+    return int(round(duration / dt)) + 1
 
 
 def _improvement(o, c):

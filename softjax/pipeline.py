@@ -288,7 +288,8 @@ def _settings(mesh):
     """Experiment settings (the same for both meshes; part of every stage's cache key)."""
     return dict(pose_duration=8.0, circle_period=4.0, circle_periods=1, circle_radius=0.035,
                 circle_center_offset=0.045, curl_fraction=1.0, snapshot_dt=0.01, snapshot_stride=2,
-                snapshot_fraction=0.75, snapshot_duration=0.5, workspace_fractions=(0.5, 1.0), id_duration=3.0, id_dt=0.01,
+                snapshot_fraction=0.75, snapshot_duration=0.5, workspace_fractions=(0.5, 1.0), id_duration=3.0,
+                id_dt=0.01,
                 id_max_iter=60, vtu_stride=25)
 
 
@@ -515,7 +516,8 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
         "workspace": st["workspace"],
         "tip_sag_m": float(np.asarray(model.marker_rest)[st["tip"]][2] - st["markers"][st["tip"]][2]),
         "modes_hz": freqs.tolist(), "modal_damping_ratio": zeta.tolist(),
-        "reduction": {"r": rom.r, "snapshot_amplitude_pa": snap_amp, "pod_vectors": rom.k, "n_snapshots": red["n_snapshots"],
+        "reduction": {"r": rom.r, "snapshot_amplitude_pa": snap_amp, "pod_vectors": rom.k,
+                      "n_snapshots": red["n_snapshots"],
                       "pod_rom_frequencies_hz": red["pod_rom_hz"].tolist(),
                       "energy_fraction": red["energy_5"], "sigma_fraction": red["sigma_5"],
                       "paper_sigma_fraction": 0.714, "singular_values": red["singular_values"][:40].tolist()},
@@ -657,7 +659,10 @@ def _report(m, mesh) -> str:
         "What this shows: the open-loop settling times, to which the Rayleigh damping was calibrated "
         "(meshes/README.md), are " + ("within" if ok_r else "outside") + " ±15 % of the paper's 6.53 s (to rest) and "
         + ("within" if ok_c else "outside") + " ±15 % of its 3.52 s (to curled). "
-        + ("The controller, linearized at rest, helps less for the step to the curled pose than for the step to "
+        + ("The controller, linearized at rest, makes the step to the curled pose worse than the open loop (ITAE): "
+           "far from rest its model is wrong enough that the closed loop settles elsewhere (figure). "
+           if (tc["improvement_percent"]["itae"] or 0) < 0 else
+           "The controller, linearized at rest, helps less for the step to the curled pose than for the step to "
            "rest (ITAE), as in the paper. " if (tr["improvement_percent"]["itae"] or 0) >
            (tc["improvement_percent"]["itae"] or 0) else
            "Unlike the paper, the controller linearized at rest helps as much or more on the step to the curled "
@@ -689,7 +694,8 @@ def _report(m, mesh) -> str:
         "", "| | nominal (start) | hidden truth | identified ± std |", "|---|---|---|---|",
         *[f"| {k} | {idr['nominal'][k]:.4g} | {idr['hidden'][k]:.4g} | "
           + (f"{fit[k]:.4g} ± {fit['std'][k]:.2g}" if np.isfinite(fit["std"].get(k, float("nan"))) else
-             f"{fit[k]:.4g} (fixed)") + " |"
+             f"{fit[k]:.4g} (fixed)") + (" (on its bound: not identified)" if k in fit.get("at_bounds", []) else "")
+          + " |"
           for k in ("alpha", "beta", "young_modulus") if k in fit],
         "", f"RMSE {fit['rmse_m'] * 1e3:.3f} mm, {fit['iterations']} iterations, {fit['seconds']:.0f} s. Closed loop "
         "to rest on the 'real' arm (same open-loop run for both):", "",

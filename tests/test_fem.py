@@ -146,3 +146,24 @@ def test_stiffness_gradient_wrt_young_modulus():
         return jnp.dot(v, model.tangent_values(u, sj.Material(1e5 * e, nu, 1070.0), jnp.zeros(0))) * 1e-5
 
     check_grads(f, (1.0, 0.45), order=1, modes=("rev", "fwd"), eps=1e-5)
+
+
+def test_cavity_gain_scales_the_pressure_load_consistently():
+    """cavity_gains (TOML pressure_gain): H, the pressure energy and the pressure-load stiffness all scale by the
+    gain (the same as the pressure times the gain), and K stays the derivative of the residual."""
+    mesh = hollow_cube()
+    fixed = mesh.group_nodes("bottom")
+    one = sj.FEModel(mesh, fixed_nodes=fixed, cavities={"c": "cavity"})
+    two = sj.FEModel(mesh, fixed_nodes=fixed, cavities={"c": "cavity"}, cavity_gains=[2.0])
+    mat = sj.Material(1e5, 0.45, 1070.0)
+    rng = np.random.default_rng(1)
+    u = 1e-4 * rng.standard_normal(one.n)
+    g = np.zeros(3)
+    np.testing.assert_allclose(np.asarray(two.actuation_matrix(u)), 2 * np.asarray(one.actuation_matrix(u)))
+    np.testing.assert_allclose(np.asarray(two.residual(u, mat, np.array([5e3]), g)),
+                               np.asarray(one.residual(u, mat, np.array([10e3]), g)), rtol=1e-12, atol=1e-12)
+    K2 = two.stiffness(u, mat, np.array([5e3]))
+    K1 = one.stiffness(u, mat, np.array([10e3]))
+    assert abs(K2 - K1).max() <= 1e-9 * abs(K1).max()
+    with pytest.raises(ValueError, match="cavity_gains"):
+        sj.FEModel(mesh, fixed_nodes=fixed, cavities={"c": "cavity"}, cavity_gains=[0.0])

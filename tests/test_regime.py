@@ -127,9 +127,12 @@ def test_circle_towards_one_side_metrics(arm, arm_ctrl):
     assert m["center_offset_m"] >= m["radius_m"]
     for k in ("open_loop", "closed_loop"):
         assert {"itae", "max_error_m"} <= set(m[k])
-    tip0 = res.reference[0]
+    rest_tip = np.asarray(lin.markers_q0).reshape(-1, 3)[-1]  # the linear plant's rest equilibrium tip
     r = np.linalg.norm(res.reference[-1, :2] - np.asarray(m["center_m"])[:2])
-    assert r == pytest.approx(0.035, rel=1e-6) and np.linalg.norm(res.reference[0] - tip0) == 0
+    assert r == pytest.approx(0.035, rel=1e-6)  # on the circle after the spiral-in
+    np.testing.assert_allclose(res.reference[0], rest_tip, atol=1e-12)  # the reference starts at the rest tip
+    d = X.curl_direction(lin, z_max=ctrl.z_max)
+    np.testing.assert_allclose((np.asarray(m["center_m"]) - rest_tip)[:2], 0.045 * d, atol=1e-12)
     pose = X.run_experiment(lin, ctrl, "to-curled", "linear", duration=1.0)
     assert pose.metrics["step_m"] > 0.05
 

@@ -179,7 +179,7 @@ def test_output_compliance_basis_meets_the_r10_goal_on_arm_coarse(coarse_pod, ar
     the held-out tip error <= 5 % of the tip excursion (issue 4 goal; displacement POD at r = 10: > 50 %)."""
     _, lin, p = coarse_pod
     # the goal was set and measured with alpha = 0.6 1/s, beta = 0.006 s; with the calibrated, lighter damping of
-    # the shipped TOML (alpha 0.77, beta 0.0015: the higher modes ring longer) the same basis gives 6.1 % (README)
+    # the shipped TOML (alpha 0.063, beta 0.00163: the higher modes ring longer) the same basis gives 1.75 % and 5.79 %
     lin = dataclasses.replace(lin, D=(0.6 * lin.M + 0.006 * lin.K).tocsr(), alpha=0.6, beta=0.006)
     T = sj.output_compliance_basis(lin)
     assert T.shape == (lin.n, 5)

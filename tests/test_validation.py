@@ -168,6 +168,11 @@ def test_robot_toml_errors(tmp_path):
         sj.load_robot(p)
     with pytest.raises(sj.RobotConfigError, match="unknown actuator 'cavity_99'"):
         r.pressure_vector({"cavity_99": 1e3})
+    assert r.actuators[0].pressure_gain == 1.0  # default: a geometrically faithful mesh
+    text = robot_file(tmp_path).read_text()
+    p.write_text(text.replace("max_pressure = 20e3", "max_pressure = 20e3\npressure_gain = 0"))
+    with pytest.raises(sj.RobotConfigError, match=r"pressure_gain must be in \(0, 100\)"):
+        sj.load_robot(p)
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
