@@ -228,12 +228,14 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
 
     simulate_j = jax.jit(simulate)
 
-    # ---- coarse global start for E (when fitted and the frame or offset is estimated): the offset and frame
-    # estimates are biased by a wrong stiffness (a faster or slower response shifts the best offset), so
-    # grid-search E over x/÷ 3 with the offset/frame estimate at each value and start from the best
+    # ---- coarse global start for E (when fitted): on a lightly damped arm the loss is multimodal in E (the
+    # ringing's phase drifts with the frequency), and from a start off by ~2x the optimizer settles where the
+    # damping is maxed out to hide the phase error (measured: beta on its x10 bound); also the offset and frame
+    # estimates are biased by a wrong stiffness. So grid-search E over x/÷ 3 (with the offset/frame estimate at
+    # each value) and start from the best
     lap("setup (reduced basis)" if reduced else "setup")
     presearch = []
-    if "young_modulus" in fit and frame == "auto" and any(o == "auto" for o in offs):
+    if "young_modulus" in fit:
         best = None
         for fac in (1 / 3, 1 / 2, 1 / 1.4, 1.0, 1.4, 2.0, 3.0):
             trial = dict(p0, young_modulus=p0["young_modulus"] * fac)
@@ -243,7 +245,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
             for r, Y, off in zip(recs, Ys, offs):
                 m = r.markers
                 tot += estimate_frame_and_offset(m.times, m.positions, Y, dt, max_offset=max_offset,
-                                                 offset=None if off == "auto" else float(off))[3] ** 2
+                                                 offset=None if off == "auto" else float(off),
+                                                 rigid=frame != "fixed")[3] ** 2
             presearch.append((trial["young_modulus"], float(np.sqrt(tot / len(recs)))))
             if best is None or tot < best[0]:
                 best = (tot, trial["young_modulus"], Ys, sim)

@@ -70,10 +70,11 @@ def _interp(Y, dt, s):
     return out
 
 
-def estimate_frame_and_offset(times, measured, Ysim, dt, *, max_offset=0.5, step=None, offset=None):
+def estimate_frame_and_offset(times, measured, Ysim, dt, *, max_offset=0.5, step=None, offset=None, rigid=True):
     """Rigid transform (mocap -> model) and time offset (pressure clock = marker clock + offset) from a simulated
     marker trajectory ``Ysim`` (T+1, k, 3) on t_k = k dt: for each candidate offset, Kabsch over all visible
     (frame, marker) pairs; the offset with the least residual wins. ``offset`` given: only the transform.
+    ``rigid=False``: the frames coincide (identity transform), only the offset is searched.
     Returns (R, t, offset, rms_m, method)."""
     vis = np.all(np.isfinite(measured), axis=2)
     # rotation is determined when the visible points of all frames together are not on one line: markers on
@@ -88,7 +89,9 @@ def estimate_frame_and_offset(times, measured, Ysim, dt, *, max_offset=0.5, step
         if ok.sum() < 3:
             continue
         P, Q = measured[ok], S[ok]
-        if can_rotate:
+        if not rigid:
+            R, t = np.eye(3), np.zeros(3)
+        elif can_rotate:
             R, t = (np.asarray(a) for a in kabsch(P, Q))
         else:
             R, t = np.eye(3), (Q - P).mean(0)
@@ -97,5 +100,6 @@ def estimate_frame_and_offset(times, measured, Ysim, dt, *, max_offset=0.5, step
             best = (R, t, tau, res)
     if best is None:
         raise ValueError("no overlap between the marker frames and the simulated time span")
-    method = "kabsch over all visible frames" if can_rotate else "translation only (markers collinear or < 3)"
+    method = ("identity (frames coincide)" if not rigid else "kabsch over all visible frames" if can_rotate
+              else "translation only (markers collinear or < 3)")
     return (*best, method)

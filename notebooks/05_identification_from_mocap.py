@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -31,7 +36,7 @@ toml = shipped_robot_path("coarse")
 root = Path(toml).parents[1]
 d = Path(tempfile.mkdtemp())
 softjax_cli(["record", str(toml), "--schedule", str(root / "examples" / "arm_coarse_steps_kpa.csv"),
-             "--pressure-units", "kPa", "--duration", "2.0", "--out", str(d / "rec.c3d"),
+             "--pressure-units", "kPa", "--duration", "2.0", "--dt", "0.002", "--out", str(d / "rec.c3d"),
              "--set", "beta=0.0045", "--set", "young_modulus=5.2e5"])
 robot = sj.load_robot(toml)
 model = sj.FEModel.from_robot(robot)
@@ -44,6 +49,7 @@ res = idn.fit_parameters(model, [idn.Recording(markers, pressures, "steps")], fi
                          frame="fixed", time_offset=0.0, max_iter=40, progress=False)
 print({k: f"{res.values[k]:.4g} ± {s:.2g}" for k, s in res.std.items()}, "RMSE %.3f mm" % (res.rmse_m * 1e3))
 assert abs(res.values["young_modulus"] / 5.2e5 - 1) < 0.03
+assert abs(res.values["beta"] / 4.5e-3 - 1) < 0.1 and not res.at_bounds  # from 2.8x below, E from 1.9x above
 
 # %%
 t = res.times[0]

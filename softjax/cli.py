@@ -1,4 +1,4 @@
-"""Command-line interface: ``softjax <command> ...`` (forms of shared/contracts.md).
+"""Command-line interface: ``softjax <command> ...``; file formats, units and JSON keys in docs/formats.md.
 
 Errors: exit status 2 and a one-line message on stderr (no traceback unless --debug).
 """
@@ -76,21 +76,38 @@ def parse_pressure(text: str) -> tuple[str, float]:
     return name.strip(), float(m.group(1)) * _PRESSURE_UNITS[unit]
 
 
+def _warn(args, text: str) -> None:
+    print(f"softjax {args.command}: warning: {text}", file=sys.stderr)
+
+
+def _guard_pressures(args, robot, values, *, source: str, unit_hint: str, clip: bool = True):
+    """Loud pressures at the CLI edge: a likely unit mistake warns (naming how to fix it); values above an actuator's
+    max_pressure warn with the limit and are clipped to it (the same in equilibrium, simulate and record)."""
+    from .schedule import pressure_limit_messages, pressure_unit_warning
+
+    values = np.asarray(values, dtype=np.float64)
+    w = pressure_unit_warning(values, robot.max_pressures)
+    if w:
+        _warn(args, f"{source}: {w} {unit_hint}")
+    over = pressure_limit_messages(values, robot.actuator_names, robot.max_pressures)
+    if over:
+        _warn(args, f"{source}: {'; '.join(over)}: " + ("clipped to max_pressure" if clip else "not clipped"))
+    return np.minimum(values, robot.max_pressures) if clip else values
+
+
 def _load(args):
+    from .errors import SoftjaxError
     from .fem import FEModel
     from .robot import load_robot
 
-    robot = load_robot(args.robot)
-    model = FEModel.from_robot(robot)
+    robot = load_robot(args.robot)  # the TOML only: pressures are checked before the mesh is read
     z = robot.pressure_vector(dict(parse_pressure(p) for p in (args.pressure or [])))
-    over = z > robot.max_pressures
-    if np.any(over):
-        names = [robot.actuators[i].name for i in np.where(over)[0]]
-        print(f"warning: pressures above max_pressure for {', '.join(names)}", file=sys.stderr)
     if np.any(z < 0):
-        from .errors import SoftjaxError
-
         raise SoftjaxError("negative cavity pressures are not allowed (vacuum is not modelled)")
+    j = int(np.argmax(z)) if z.size else 0
+    z = z if not z.size else _guard_pressures(args, robot, z, source="--pressure",
+                         unit_hint=f"A value without a unit is in Pa; write e.g. {robot.actuator_names[j]}={z[j]:g}kPa.")
+    model = FEModel.from_robot(robot)
     g = (0.0, 0.0, 0.0) if args.no_gravity else robot.gravity
     return robot, model, z, np.asarray(g)
 
@@ -164,12 +181,10 @@ def cmd_simulate(args):
     from .fem import FEModel
     from .linearize import linearize
     from .robot import load_robot
-    from .schedule import PressureSchedule
 
     robot = load_robot(args.robot)
+    sched = _schedule(args, robot, interpolation=args.interpolation)
     model = FEModel.from_robot(robot)
-    sched = PressureSchedule.from_csv(args.schedule, robot.actuator_names, units=args.pressure_units,
-                                      interpolation=args.interpolation).clipped(robot.max_pressures)
     g = np.zeros(3) if args.no_gravity else np.asarray(robot.gravity)
     ref = solve_equilibrium(model, None, np.zeros(model.m), g)
     stride = args.vtu_stride if args.vtu else None
@@ -189,6 +204,19 @@ def cmd_simulate(args):
     print(f"wrote {args.out}: {steps} steps of {args.dt:g} s, {args.model} model, {args.integrator}, "
           f"{tr.seconds:.2f} s ({steps / max(tr.seconds, 1e-9):.1f} steps/s)", file=sys.stderr)
     return 0
+
+
+def _schedule(args, robot, **kw):
+    """--schedule read in --pressure-units, unit-checked and clipped to max_pressure (with a one-line warning)."""
+    import dataclasses
+
+    from .schedule import PressureSchedule
+
+    sched = PressureSchedule.from_csv(args.schedule, robot.actuator_names, units=args.pressure_units, **kw)
+    hint = (f"The schedule is read in {args.pressure_units}; pass --pressure-units kPa (or mbar, bar) "
+            "if it is written in another unit.")
+    values = _guard_pressures(args, robot, sched.values, source=str(args.schedule), unit_hint=hint)
+    return dataclasses.replace(sched, values=values)
 
 
 def sim_material(robot):
@@ -212,7 +240,7 @@ def cmd_mesh(args):
 def cmd_reproduce(args):
     from .pipeline import reproduce
 
-    reproduce(mesh=args.mesh, out=Path(args.out))
+    reproduce(mesh=args.mesh, out=Path(args.out), vtu=args.vtu)
     return 0
 
 
@@ -248,7 +276,11 @@ def cmd_snapshots(args):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="softjax", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="softjax", description="softjax: differentiable FEM of pneumatic soft robots (SI units inside).",
+        epilog="File formats (robot TOML, schedules, recordings, exports, JSON and metrics keys): docs/formats.md "
+               f"in the repository ({Path(__file__).resolve().parents[1] / 'docs' / 'formats.md'}). Pressures are "
+               "in Pa unless a unit is written (30kPa) or --pressure-units is given.")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -259,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--no-gravity", action="store_true")
         sp.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
 
-    s = sub.add_parser("equilibrium", help="static equilibrium q0 (JSON per contract with --json)")
+    s = sub.add_parser("equilibrium", help="static equilibrium q0 (JSON with --json, docs/formats.md section 4)")
     robot_args(s)
     s.add_argument("--json", action="store_true")
     s.add_argument("--out", help="write the deformed arm as VTU")
@@ -434,6 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("reproduce", help="the paper pipeline on the shipped arm, writing a report")
     s.add_argument("--mesh", choices=["coarse", "paper"], default="coarse")
     s.add_argument("--out", default="report")
+    s.add_argument("--vtu", action="store_true",
+                   help="also write VTU series of the closed-loop runs (DIR/vtu/<task>/series.pvd; ~60 MB on arm_coarse)")
     s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_reproduce)
     return p
@@ -500,8 +534,8 @@ def cmd_synthesize(args):
     from .rom import load_rom
 
     t0 = time.perf_counter()
+    rom = load_rom(args.rom)  # a bad file fails before the equilibrium is solved
     robot, model, lin = _robot_linearization(args.robot)
-    rom = load_rom(args.rom)
     if rom.basis.shape[0] != lin.n:
         raise SoftjaxError(f"{args.rom}: ROM basis has {rom.basis.shape[0]} DOFs, {args.robot} has {lin.n}")
     if list(rom.actuator_names) and list(rom.actuator_names) != list(lin.actuator_names):
@@ -532,12 +566,12 @@ def cmd_experiment(args):
     from .experiments import plot_experiment, run_experiment
     from .fem import Material
 
+    target = _floats(args.target, 3, "--target") if args.target else None
     ctrl = load_controller(args.controller)
     robot, model, lin = _robot_linearization(args.robot)
     if ctrl.L.shape[0] != lin.H.shape[0] or ctrl.rom is None or ctrl.rom.basis.shape[0] != lin.n:
         raise SoftjaxError(f"{args.controller}: controller does not match {args.robot} "
                            f"({ctrl.L.shape[0]} inputs; robot has {lin.H.shape[0]} cavities, {lin.n} DOFs)")
-    target = _floats(args.target, 3, "--target") if args.target else None
     res = run_experiment(lin, ctrl, args.task, args.plant, model=model,
                          material=Material(robot.young_modulus, robot.poisson_ratio, robot.density),
                          dt=args.dt, duration=args.duration, target=target, radius=args.radius,
@@ -577,22 +611,25 @@ def cmd_record(args):
 
     from .fem import FEModel
     from .robot import load_robot
-    from .schedule import PressureSchedule
 
-    robot = load_robot(args.robot)
-    model = FEModel.from_robot(robot)
-    sched = PressureSchedule.from_csv(args.schedule, robot.actuator_names, units=args.pressure_units)
+    from .errors import SoftjaxError
+
     par = {}
     for item in args.set or []:
         k, _, v = item.partition("=")
         if k not in idn.PARAMETERS:
-            from .errors import SoftjaxError
-
             raise SoftjaxError(f"--set {item}: unknown parameter {k!r} ({', '.join(idn.PARAMETERS)})")
-        par[k] = float(v)
+        try:
+            par[k] = float(v)
+        except ValueError:
+            raise SoftjaxError(f"--set {item}: not a number") from None
+    frame_offset = _floats(args.frame_offset, 6, "--frame-offset")
+    robot = load_robot(args.robot)
+    sched = _schedule(args, robot)
+    model = FEModel.from_robot(robot)
     rec, log = idn.synthesize_recording(
         model, sched, args.duration, rate=args.rate, pressure_rate=args.log_rate, noise_mm=args.noise_mm,
-        dropout=args.dropout, frame_offset=_floats(args.frame_offset, 6, "--frame-offset"),
+        dropout=args.dropout, frame_offset=frame_offset,
         time_offset=args.time_offset, dt=args.dt, integrator=args.integrator, simulator=args.model,
         parameters=par, seed=args.seed)
     out = Path(args.out)
@@ -614,16 +651,23 @@ def cmd_identify(args):
     from .fem import FEModel
     from .robot import load_robot
 
-    robot = load_robot(args.robot)
-    model = FEModel.from_robot(robot)
     if len(args.markers) != len(args.pressures):
         raise SoftjaxError(f"give one --pressures per --markers ({len(args.markers)} vs {len(args.pressures)})")
+    try:
+        offset = "auto" if args.time_offset == "auto" else float(args.time_offset)
+    except ValueError:
+        raise SoftjaxError(f"--time-offset must be 'auto' or seconds, got {args.time_offset!r}") from None
+    unknown = [f for f in args.fit.split(",") if f.strip() not in idn.PARAMETERS]
+    if unknown:
+        raise SoftjaxError(f"--fit {args.fit}: unknown parameter(s) {unknown} ({', '.join(idn.PARAMETERS)})")
+    robot = load_robot(args.robot)
     recs = []
-    for mk, pr in zip(args.markers, args.pressures):
+    for mk, pr in zip(args.markers, args.pressures):  # recordings are read and checked before the mesh
         m = idn.read_markers(mk, units=args.marker_units)
         p = idn.read_pressures(pr, robot.actuator_names, units=args.pressure_units)
+        _guard_pressures(args, robot, p.values, source=str(pr), clip=False,  # a measured log is not altered
+                         unit_hint=f"The log is read in {args.pressure_units}; pass --pressure-units.")
         recs.append(idn.Recording(m, p, Path(mk).name))
-    offset = "auto" if args.time_offset == "auto" else float(args.time_offset)
     initial = {}
     for item in args.initial or []:
         k, _, v = item.partition("=")
@@ -633,6 +677,7 @@ def cmd_identify(args):
             initial[k] = float(v)
         except ValueError:
             raise SoftjaxError(f"--initial {item}: not a number") from None
+    model = FEModel.from_robot(robot)
     res = idn.fit_parameters(model, recs, fit=args.fit, initial=initial, dt=args.dt, simulator=args.model,
                              n_modes=args.n_modes, frame=args.frame, time_offset=offset,
                              fit_time_offset=args.fit_time_offset, optimizer=args.optimizer, max_iter=args.max_iter,
@@ -657,12 +702,53 @@ def cmd_identify(args):
     return 0
 
 
+# argument checks that run before any file is read or model built (option name, condition)
+_POSITIVE = {"duration": "--duration", "dt": "--dt", "n": "-n", "vtu_stride": "--vtu-stride", "stride": "--stride",
+             "batch": "--batch", "rate": "--rate", "log_rate": "--log-rate", "period": "--period",
+             "max_iter": "--max-iter", "n_modes": "--n-modes", "max_rank": "--max-rank", "input_weight": "--input-weight",
+             "position_scale": "--position-scale", "radius": "--radius", "size": "--size"}
+_NONNEGATIVE = {"noise": "--noise", "noise_mm": "--noise-mm", "valve_time_constant": "--valve-time-constant",
+                "center_offset": "--center-offset"}
+_INPUT_FILES = {"robot": "robot TOML", "schedule": "schedule", "controller": "controller file", "rom": "ROM file",
+                "snapshots": "snapshot file", "markers": "marker file", "pressures": "pressure log"}
+
+
+def check_arguments(args) -> None:
+    """Fail fast (before loading a mesh or solving anything): numbers out of range, input files that do not exist."""
+    import math
+
+    from .errors import SoftjaxError
+
+    for key, opt in _POSITIVE.items():
+        v = getattr(args, key, None)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise SoftjaxError(f"{opt} must be > 0, got {v:g}")
+    for key, opt in _NONNEGATIVE.items():
+        v = getattr(args, key, None)
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise SoftjaxError(f"{opt} must be >= 0, got {v:g}")
+    if getattr(args, "dropout", None) is not None and not 0 <= args.dropout < 1:
+        raise SoftjaxError(f"--dropout is a fraction of frames in [0, 1), got {args.dropout:g}")
+    if getattr(args, "rate_fraction", None) is not None and not 0 < args.rate_fraction < 1:
+        raise SoftjaxError(f"--rate-fraction must be in (0, 1), got {args.rate_fraction:g}")
+    if args.command == "simulate" and args.dt > args.duration:
+        raise SoftjaxError(f"--dt {args.dt:g} s is longer than --duration {args.duration:g} s")
+    for key, what in _INPUT_FILES.items():
+        v = getattr(args, key, None)
+        for path in (v if isinstance(v, list) else [v] if v else []):
+            if not Path(path).is_file():
+                raise SoftjaxError(f"{what} not found: {path}")
+    for item in getattr(args, "pressure", None) or []:
+        parse_pressure(item)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from .errors import SoftjaxError
 
     try:
+        check_arguments(args)
         if getattr(args, "json", False):
             with _StdoutToStderr():
                 return int(args.func(args) or 0)

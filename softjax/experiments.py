@@ -216,6 +216,7 @@ class ExperimentResult:
     closed_markers: np.ndarray | None = None
     closed_trajectory: object = None  # dynamics.Trajectory (states every keep_states steps, for VTU series)
     open_trajectory: object = None  # dynamics.Trajectory of the open-loop run (reusable: run_experiment(open_loop=))
+    actuator_names: tuple = ()  # the columns of the pressure arrays
 
     def to_json(self) -> dict:
         return self.metrics
@@ -412,7 +413,8 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         metrics["feedforward_pressure_max_pa"] = float(zff.max())
     return ExperimentResult(task, plant, times, ref, tr_o.markers[:, tip_i], tr_c.markers[:, tip_i], zc,
                             np.array(ctrl.log_t), sched.sample(times), metrics, time.perf_counter() - t_start,
-                            tr_o.markers, tr_c.markers, tr_c if keep_states else None, tr_o)
+                            tr_o.markers, tr_c.markers, tr_c if keep_states else None, tr_o,
+                            tuple(lin.actuator_names))
 
 
 def plot_experiment(res: ExperimentResult, path, *, title: str | None = None):
@@ -440,7 +442,14 @@ def plot_experiment(res: ExperimentResult, path, *, title: str | None = None):
         ax[1].axhline(0.03 * eo[0], color="gray", lw=0.8, ls=":", label="3 % band")
     ax[1].set_ylabel("tip error |e| [mm]")
     ax[1].legend(fontsize=8)
-    ax[2].step(res.sample_times, res.closed_pressures / 1e3, where="post", lw=0.8)
+    zc = np.asarray(res.closed_pressures)
+    m_in = zc.shape[1] if zc.ndim == 2 else 1
+    colors = plt.cm.tab20(np.linspace(0, 1, max(m_in, 1)))  # the cavity colours of the report's arm figure
+    names = list(res.actuator_names) or [f"input {i + 1}" for i in range(m_in)]
+    for i in range(m_in):
+        ax[2].step(res.sample_times, zc.reshape(len(zc), -1)[:, i] / 1e3, where="post", lw=0.8, color=colors[i],
+                   label=names[i].replace("cavity_", "c"))
+    ax[2].legend(ncol=6 if m_in > 6 else m_in, fontsize=6.5, title="cavity", title_fontsize=7, loc="upper right")
     ax[2].set_ylabel("closed-loop pressures [kPa]")
     ax[2].set_xlabel("time [s]")
     m = res.metrics

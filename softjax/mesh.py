@@ -171,8 +171,10 @@ def _read_meshio(path: Path):
         raise MeshError("meshio is required to read meshes") from exc
     if not path.is_file():
         raise MeshError(f"mesh file not found: {path}")
+    # .msh is ambiguous to meshio (ansys, gmsh): it tries ansys first and prints the failure to stdout
+    fmt = "gmsh" if path.suffix.lower() == ".msh" else None
     try:
-        return meshio.read(path)
+        return meshio.read(path, file_format=fmt)
     except Exception as exc:  # meshio raises many kinds
         raise MeshError(f"{path}: meshio could not read the file ({type(exc).__name__}: {exc})") from None
 

@@ -10,11 +10,14 @@ controller re-synthesized from the identified linearization and the closed loop 
 Every stage caches its result under ``DIR/.cache`` keyed by a content hash of its inputs (robot TOML, mesh, the
 stage's settings, the upstream stages' keys and the softjax source): a second run skips finished stages; a run that
 was killed resumes at the stage it was in. Writes ``DIR/metrics.json`` (every number), ``DIR/index.md`` (tables and
-figures), PNG figures and VTU series of the closed-loop runs (``DIR/vtu/<task>/series.pvd``, ParaView).
+figures), PNG figures and, with ``vtu=True`` (``--vtu``), VTU series of the closed-loop runs
+(``DIR/vtu/<task>/series.pvd``, ParaView). Stage results are gzip-compressed; the snapshot file is removed once the
+POD is done (it is rebuilt only when the reduction has to be recomputed).
 """
 
 from __future__ import annotations
 
+import gzip
 import hashlib
 import json
 import os
@@ -41,6 +44,10 @@ FITTED = ("beta", "young_modulus")
 # identification demo: pressure steps at this fraction of max_pressure (moderate motion, where the linearization
 # about rest that the default fit uses is accurate; large-motion fits are future work)
 ID_PRESSURE_FRACTION = 0.1
+# the demo session's unknown mocap frame (rotation vector in deg, translation in mm, as `softjax record
+# --frame-offset`) and the pressure log's clock offset (s): the README's CLI demo values
+ID_FRAME_OFFSET = (2.0, -1.0, 3.0, 5.0, -3.0, 10.0)
+ID_CLOCK_OFFSET_S = 0.05
 
 
 def shipped_robot_path(mesh: str = "coarse") -> Path:
@@ -81,26 +88,28 @@ class StageCache:
                                       default=str).encode())
         return h.hexdigest()[:20]
 
-    def run(self, name, settings, fn, deps=()):
+    def run(self, name, settings, fn, deps=(), valid=None):
+        """``valid(res)``: a cached result that fails it (e.g. a file it names was removed) is recomputed."""
         k = self.key(name, settings, deps)
         self.keys[name] = k
-        path = self.dir / f"{name}-{k}.pkl"
+        path = self.dir / f"{name}-{k}.pkl.gz"
         t = time.perf_counter()
         if path.exists():
             try:
-                with path.open("rb") as f:
+                with gzip.open(path, "rb") as f:
                     res, seconds = pickle.load(f)
-                self.timings[name] = seconds  # the time the stage took when it was computed
-                self.cached[name] = True
-                print(f"[{time.strftime('%H:%M:%S')}] {name}: cached ({path.name})", flush=True)
-                return res
+                if valid is None or valid(res):
+                    self.timings[name] = seconds  # the time the stage took when it was computed
+                    self.cached[name] = True
+                    print(f"[{time.strftime('%H:%M:%S')}] {name}: cached ({path.name})", flush=True)
+                    return res
             except Exception:  # noqa: BLE001 — a truncated file from a killed run: recompute
                 path.unlink(missing_ok=True)
         print(f"[{time.strftime('%H:%M:%S')}] {name} ...", flush=True)
         res = fn()
         seconds = time.perf_counter() - t
         tmp = path.with_suffix(".tmp")
-        with tmp.open("wb") as f:
+        with gzip.open(tmp, "wb", compresslevel=1) as f:  # results are mostly float arrays: ~2x smaller
             pickle.dump((res, seconds), f, protocol=pickle.HIGHEST_PROTOCOL)
         tmp.replace(path)  # atomic: a killed run leaves no half-written result
         self.timings[name] = seconds
@@ -293,8 +302,9 @@ def _settings(mesh):
                 id_max_iter=60, vtu_stride=25)
 
 
-def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str = "all") -> dict:
-    """Run the pipeline (module docstring) on ``meshes/arm_<mesh>.toml``; returns the metrics dict."""
+def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str = "all", vtu: bool = False) -> dict:
+    """Run the pipeline (module docstring) on ``meshes/arm_<mesh>.toml``; returns the metrics dict. ``vtu``: also
+    write VTU series of the closed-loop runs (``DIR/vtu/<task>/series.pvd``, ~20 MB per task on arm_coarse)."""
     from . import control as C
     from . import experiments as X
     from .equilibrium import solve_equilibrium
@@ -391,10 +401,14 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
                            progress=True, overwrite=True)
         return {"path": str(path), "seconds": time.perf_counter() - t}
 
-    sn = cache.run("snapshots", snap_settings, snapshots, deps=("statics",))
+    cache.keys["snapshots"] = cache.key("snapshots", snap_settings, ("statics",))
 
     def reduction():
+        # the snapshot file (tens of MB) is needed only here: made when the reduction is (re)computed, removed after
+        sn = cache.run("snapshots", snap_settings, snapshots, deps=("statics",),
+                       valid=lambda r: Path(r["path"]).is_file())
         p = pod_from_file(sn["path"], "velocity", max_rank=60, block=200)
+        Path(sn["path"]).unlink(missing_ok=True)
         rom_pod = reduce_linearization(lin, p.basis, 10, pod=p)
         _, V = lowest_modes(lin.K, lin.M, 5)
         rom_modal = reduce_linearization(lin, V, 10)
@@ -432,18 +446,21 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
                                    duration=S["pose_duration"] if task != "circle" else None,
                                    period=S["circle_period"], periods=S["circle_periods"],
                                    radius=S["circle_radius"], center_offset=S["circle_center_offset"],
-                                   curl_fraction=S["curl_fraction"], progress=True, keep_states=S["vtu_stride"])
-            write_vtu_series(out / "vtu" / task, model, res.closed_trajectory, mat)
+                                   curl_fraction=S["curl_fraction"], progress=True,
+                                   keep_states=S["vtu_stride"] if vtu else None)
+            if vtu:
+                write_vtu_series(out / "vtu" / task, model, res.closed_trajectory, mat)
             res.closed_trajectory = None
             return res
         return fn
 
     exps = {}
     for task in ("to-rest", "to-curled", "circle"):
-        exps[task] = cache.run(f"experiment_{task}", {k: S[k] for k in ("pose_duration", "circle_period",
-                                                                       "circle_periods", "circle_radius",
-                                                                       "circle_center_offset", "curl_fraction")},
-                               experiment(task), deps=("synthesis",))
+        settings = {k: S[k] for k in ("pose_duration", "circle_period", "circle_periods", "circle_radius",
+                                      "circle_center_offset", "curl_fraction")}
+        if vtu:  # a run without VTU does not keep the states: asking for them later recomputes the stage
+            settings["vtu_stride"] = S["vtu_stride"]
+        exps[task] = cache.run(f"experiment_{task}", settings, experiment(task), deps=("synthesis",))
     X.plot_experiment(exps["to-rest"], out / "fig7_to_rest.png", title="to rest (Fig. 7), nonlinear full-order plant")
     X.plot_experiment(exps["to-curled"], out / "fig8_to_curled.png",
                       title="to curled (Fig. 8), nonlinear full-order plant")
@@ -467,9 +484,11 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
         pz = ID_PRESSURE_FRACTION * float(zmax.min())
         sched = PressureSchedule.from_dict(tt, {names[0]: [pz, 0, 0, 2 * pz / 3], names[5]: [0, 0, 5 * pz / 6, 0],
                                                 names[10]: [0, pz, 0, 0]}, names)
-        rec, log = idn.synthesize_recording(model, sched, S["id_duration"], parameters=HIDDEN, dt=2e-3)
+        rec, log = idn.synthesize_recording(model, sched, S["id_duration"], parameters=HIDDEN, dt=2e-3,
+                                            frame_offset=ID_FRAME_OFFSET, time_offset=ID_CLOCK_OFFSET_S)
+        # as a user's session: the mocap frame and the pressure log's clock offset are unknown and fitted too
         fit = idn.fit_parameters(model, [idn.Recording(rec, log, "multi-step")], fit=list(FITTED), dt=S["id_dt"],
-                                 frame="fixed", time_offset=0.0, max_iter=S["id_max_iter"], progress=True,
+                                 frame="auto", time_offset="auto", max_iter=S["id_max_iter"], progress=True,
                                  checkpoint=out / ".cache" / "identification_checkpoint.pkl")
         idn.plot_fit(fit, out / "identification_fit.png")
         v = fit.values
@@ -491,12 +510,14 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
         X.plot_experiment(runs["identified_controller"], out / "identified_to_rest.png",
                           title="to rest on the 'real' arm (hidden parameters), controller from the identified model")
         fj = fit.to_json()
-        return {"fit": fj, "hidden": HIDDEN, "nominal": {"alpha": robot.rayleigh_alpha, "beta": robot.rayleigh_beta,
+        return {"fit": fj, "hidden": HIDDEN, "frame_offset": list(ID_FRAME_OFFSET), "clock_offset_s": ID_CLOCK_OFFSET_S,
+                "nominal": {"alpha": robot.rayleigh_alpha, "beta": robot.rayleigh_beta,
                                                          "young_modulus": robot.young_modulus},
                 "closed_loop": {k: r.metrics for k, r in runs.items()},
                 "controller_identified": {k: v for k, v in ctrl_id.info.items() if isinstance(v, (int, float))}}
 
     idr = cache.run("identification", {"hidden": HIDDEN, "fitted": FITTED, "fraction": ID_PRESSURE_FRACTION,
+                                       "frame": ID_FRAME_OFFSET, "clock": ID_CLOCK_OFFSET_S,
                                        **{k: S[k] for k in ("id_duration", "id_dt", "id_max_iter")}},
                     identification, deps=("reduction", "synthesis", "experiment_to-rest"))
 
@@ -530,11 +551,13 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
         "identification": idr,
         "paper_table1": PAPER_TABLE1,
         "timings_s": cache.timings, "cached": cache.cached, "total_s": time.perf_counter() - t_all,
+        "vtu_series": bool(vtu),
     }
     _check_contract_keys(metrics)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
     (out / "index.md").write_text(_report(metrics, mesh))
-    print(f"wrote {out}/index.md, {out}/metrics.json, figures, VTU series ({time.perf_counter() - t_all:.1f} s)")
+    print(f"wrote {out}/index.md, {out}/metrics.json, figures{', VTU series' if vtu else ''} "
+          f"({time.perf_counter() - t_all:.1f} s)")
     return metrics
 
 
@@ -560,6 +583,43 @@ def _check_contract_keys(m):
 
 def _fmt(x, f="{:.3g}"):
     return "—" if x is None else f.format(x)
+
+
+def _identification_sentence(idr) -> str:
+    """One sentence on the fit: each fitted parameter's error against its standard error, convergence."""
+    fit = idr["fit"]
+    parts = []
+    for k in ("alpha", "beta", "young_modulus"):
+        sd = fit["std"].get(k)
+        if k in fit and sd is not None and np.isfinite(sd) and sd > 0:
+            e = fit[k] / idr["hidden"][k] - 1
+            parts.append(f"{k} is {abs(e) * 100:.2g} % {'above' if e > 0 else 'below'} the truth "
+                         f"({abs(fit[k] - idr['hidden'][k]) / sd:.1f} std)")
+    text = "What this shows: " + "; ".join(parts) + "."
+    if fit.get("at_bounds"):
+        text += f" {', '.join(fit['at_bounds'])} ended on the search bound: not identified from this recording."
+    elif not fit["converged"]:
+        text += " The optimizer stopped before its convergence test (see metrics.json: history)."
+    far = [k for k in ("alpha", "beta", "young_modulus") if k in fit and fit["std"].get(k)
+           and np.isfinite(fit["std"][k]) and abs(fit[k] - idr["hidden"][k]) > 3 * fit["std"][k]]
+    if far:
+        text += (f" {', '.join(far)} lies more than 3 std from the truth: a model error (the linearization about "
+                 "rest) rather than noise.")
+    return text
+
+
+def _controller_comparison_sentence(idr) -> str:
+    cl = idr["closed_loop"]
+    a, b = cl["nominal_controller"]["closed_loop"]["itae"], cl["identified_controller"]["closed_loop"]["itae"]
+    d = 100 * (b / a - 1)
+    if abs(d) < 2:
+        return (f"Both controllers perform alike on the 'real' arm (ITAE {d:+.1f} %): the nominal model is close "
+                "enough here, and the certified gains are modest, so the identification matters little for this step.")
+    if d < 0:
+        return f"The controller from the identified model is better on the 'real' arm (ITAE {d:+.1f} %)."
+    return (f"The controller from the identified model is worse on the 'real' arm (ITAE {d:+.1f} %): its model is "
+            "closer to the arm, but the gain is re-synthesized with the same weights and certified rate, so the closed "
+            "loop changes with the model; nothing makes it better by construction (the tuning is not re-optimized).")
 
 
 def _report(m, mesh) -> str:
@@ -599,7 +659,14 @@ def _report(m, mesh) -> str:
         lines.append(f"| {name} (segment {k + 1}) | {r['tip_displacement_norm_m'] * 1e3:.1f} | "
                      f"{r['segment_bend_deg'][k]:.1f} | {r['cavity_volume_change']:+.0%} | "
                      f"{r['max_principal_stretch']:.2f} | {r['iterations']} |")
+    seg = [singles[n]["segment_bend_deg"][k] for k, n in enumerate(list(singles)[::4][:3])]
+    tips = [singles[n]["tip_displacement_norm_m"] for n in list(singles)[::4][:3]]
     lines += [
+        "", f"What this shows: one cavity at max_pressure bends its own segment by {min(seg):.0f}-{max(seg):.0f} deg; "
+        + ("the tip moves most for the top segment (the whole arm below it turns with it). " if tips[0] == max(tips)
+           else "") + "The cavity volume grows "
+        "strongly (ballooning of the thin walls between the ribs), which limits the usable pressure "
+        "(meshes/README.md).",
         "", f"Curled pose of the experiments: tip {tc['step_m'] * 100:.1f} cm from the rest tip (the paper gives no "
         "number; its Table I ITAE values suggest a step of tens of cm; ours is limited by the cavities' ballooning, "
         "meshes/README.md). Circle: radius "
@@ -689,26 +756,41 @@ def _report(m, mesh) -> str:
         "## Identification demo", "",
         "A synthetic 120 Hz recording (0.2 mm noise, gaps) of an arm whose parameters are hidden from the fit "
         "(pressure steps at a moderate fraction of max_pressure, where the linearization about rest that the fit "
-        "uses is accurate); fit of beta and E by L-BFGS through the differentiable reduced model, starting from the "
-        "nominal TOML values (alpha held: a single multi-step recording does not separate alpha from beta).",
-        "", "| | nominal (start) | hidden truth | identified ± std |", "|---|---|---|---|",
+        "uses is accurate), in a mocap frame rotated and shifted against the model's and with the pressure log's "
+        "clock offset, as a real session: the fit (L-BFGS through the differentiable reduced model, from the "
+        "nominal TOML values) estimates beta and E together with the frame and the clock offset; alpha is held (a "
+        "single multi-step recording does not separate alpha from beta).",
+        "", "| | nominal (start) | hidden truth | identified ± std | error / std |", "|---|---|---|---|---|",
         *[f"| {k} | {idr['nominal'][k]:.4g} | {idr['hidden'][k]:.4g} | "
-          + (f"{fit[k]:.4g} ± {fit['std'][k]:.2g}" if np.isfinite(fit["std"].get(k, float("nan"))) else
-             f"{fit[k]:.4g} (fixed)") + (" (on its bound: not identified)" if k in fit.get("at_bounds", []) else "")
+          + (f"{fit[k]:.4g} ± {fit['std'][k]:.2g} | {(fit[k] - idr['hidden'][k]) / fit['std'][k]:+.1f}"
+             if np.isfinite(fit["std"].get(k, float("nan"))) and fit["std"].get(k, 0) > 0 else
+             f"{fit[k]:.4g} (fixed) | —") + (" (on its bound: not identified)" if k in fit.get("at_bounds", []) else "")
           + " |"
           for k in ("alpha", "beta", "young_modulus") if k in fit],
-        "", f"RMSE {fit['rmse_m'] * 1e3:.3f} mm, {fit['iterations']} iterations, {fit['seconds']:.0f} s. Closed loop "
+        *([f"| clock offset (s) | auto | {idr['clock_offset_s']:.3f} | {fit['time_offsets_s'][0]:.4f} | — |",
+           "| mocap frame rotation (deg) | auto | " + ", ".join(f"{x:g}" for x in idr["frame_offset"][:3]) + " | "
+           + ", ".join(f"{x:.2f}" for x in fit["frame"][0]["rotation_deg"]) + " | — |",
+           "| mocap frame translation (mm) | auto | " + ", ".join(f"{x:g}" for x in idr["frame_offset"][3:]) + " | "
+           + ", ".join(f"{1e3 * x:.2f}" for x in fit["frame"][0]["translation_m"]) + " | — |"]
+          if "frame_offset" in idr else []),
+        "", _identification_sentence(idr), "",
+        f"RMSE {fit['rmse_m'] * 1e3:.3f} mm, {fit['iterations']} iterations, {fit['seconds']:.0f} s. Closed loop "
         "to rest on the 'real' arm (same open-loop run for both):", "",
         "| controller | ITAE (mm s²) | 3 % settling (s) | ITAE improvement |", "|---|---|---|---|",
         *[f"| {k.replace('_', ' ')} | {r['closed_loop']['itae'] * 1e3:.4g} | "
           f"{_fmt(r['closed_loop']['settling_time_s'], '{:.2f}')} | {pct(r['improvement_percent']['itae'])} |"
           for k, r in idr["closed_loop"].items()],
+        "", _controller_comparison_sentence(idr),
         "", "![fit](identification_fit.png)", "", "![identified](identified_to_rest.png)", "",
         "## Run time (2-core VM unless stated)", "",
         "| stage | s when computed | from cache in this run |", "|---|---|---|",
         *[f"| {k} | {v:.1f} | {m['cached'].get(k)} |" for k, v in m["timings_s"].items()],
         f"| sum of stages | {sum(m['timings_s'].values()):.1f} | |", f"| this run | {m['total_s']:.1f} | |", "",
-        "Files: `metrics.json`, `lin.npz`, `rom.npz`, `ctrl.npz`, `vtu/<task>/series.pvd` (closed-loop runs, "
-        "ParaView), `equilibrium_gravity.vtu`.", "",
+        "Cached stages show the time they took when they were computed; a rerun with unchanged inputs takes seconds. "
+        "The nonlinear closed-loop experiments dominate: every plant step is a Newton solve of the full-order model.",
+        "",
+        "Files: `metrics.json`, `lin.npz`, `rom.npz`, `ctrl.npz`, `equilibrium_gravity.vtu`"
+        + (", `vtu/<task>/series.pvd` (closed-loop runs, ParaView)." if m.get("vtu_series") else
+           "; VTU series of the closed-loop runs with `softjax reproduce --vtu`."), "",
     ]
     return "\n".join(lines)

@@ -1,4 +1,4 @@
-"""Robot description: the TOML file of ``shared/contracts.md`` section 1 (SI units)."""
+"""Robot description: the TOML file of ``docs/formats.md`` section 1 (SI units)."""
 
 from __future__ import annotations
 
@@ -141,6 +141,12 @@ def robot_from_dict(data: dict, path: Path | None = None) -> Robot:
     units = _get(mesh, "units", f"{where} [mesh]", str, "m")
     if units not in _UNITS:
         raise RobotConfigError(f"{where} [mesh].units must be 'm' or 'mm', got {units!r}")
+    element = _get(mesh, "element", f"{where} [mesh]", str, "P1")
+    if element == "P2":  # in the file format (docs/formats.md section 1), not in the solver yet
+        raise RobotConfigError(f"{where} [mesh].element = 'P2' (10-node tetrahedra) is not implemented yet; "
+                               "use 'P1'")
+    if element != "P1":
+        raise RobotConfigError(f"{where} [mesh].element must be 'P1' or 'P2', got {element!r}")
 
     mat = data.get("material")
     if not isinstance(mat, dict):

@@ -17,13 +17,44 @@ import numpy as np
 
 from .errors import SoftjaxError
 
-__all__ = ["ScheduleError", "PressureSchedule", "PRESSURE_UNITS"]
+__all__ = ["ScheduleError", "PressureSchedule", "PRESSURE_UNITS", "format_pressure", "pressure_unit_warning",
+           "pressure_limit_messages"]
 
 PRESSURE_UNITS = {"Pa": 1.0, "kPa": 1e3, "mbar": 100.0, "bar": 1e5}
 
 
 class ScheduleError(SoftjaxError, ValueError):
     """A pressure schedule is malformed (NaN, negative, unknown actuator, bad time column)."""
+
+
+def format_pressure(pa: float) -> str:
+    """'200 kPa', '30 Pa', '1.5 kPa': a pressure in Pa written with the unit a reader expects."""
+    pa = float(pa)
+    return f"{pa / 1e3:.4g} kPa" if abs(pa) >= 1e3 else f"{pa:.4g} Pa"
+
+
+def pressure_unit_warning(values, max_pressures, *, fraction: float = 0.01) -> str | None:
+    """A sentence if every nonzero pressure (Pa) is below ``fraction`` of the smallest ``max_pressure``: the values
+    were most likely written in another unit (kPa read as Pa). None when they look plausible or are all zero."""
+    v = np.asarray(values, dtype=np.float64)
+    nz = v[v > 0]
+    if nz.size == 0:
+        return None
+    limit = float(np.min(max_pressures))
+    peak = float(np.max(nz))
+    if peak >= fraction * limit:
+        return None
+    return (f"the largest pressure is {format_pressure(peak)}, below {100 * fraction:g} % of the smallest "
+            f"max_pressure ({format_pressure(limit)}): is the unit wrong?")
+
+
+def pressure_limit_messages(values, actuator_names, max_pressures) -> list[str]:
+    """One phrase per actuator whose pressures (Pa, any shape (..., m)) exceed its max_pressure."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1, len(actuator_names))
+    mx = np.asarray(max_pressures, dtype=np.float64).reshape(-1)
+    peak = v.max(axis=0)
+    return [f"{n} up to {format_pressure(peak[j])} > max_pressure {format_pressure(mx[j])}"
+            for j, n in enumerate(actuator_names) if peak[j] > mx[j]]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

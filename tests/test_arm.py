@@ -1,6 +1,4 @@
-"""The shipped arm (arm_coarse): equilibria, bending directions, CLI outputs of the contract."""
-
-import json
+"""The shipped arm (arm_coarse): equilibria, bending directions, gradients (CLI outputs: tests/test_readme.py)."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +6,6 @@ import numpy as np
 import pytest
 
 import softjax as sj
-from softjax.cli import main
 
 
 def test_arm_model_structure(arm_robot, arm_model):
@@ -70,22 +67,3 @@ def test_tip_gradient_wrt_pressure_matches_fd(arm_robot, arm_model, arm_gravity)
     assert grad < 0  # cavity_1 at +x: tip moves to -x
     assert abs(grad - fd) <= 1e-3 * abs(fd)
 
-
-def test_cli_contract_outputs(arm_robot, tmp_path, capsys):
-    toml = str(arm_robot.path)
-    assert main(["equilibrium", toml, "--json", "--pressure", "cavity_2=20kPa"]) == 0
-    out = json.loads(capsys.readouterr().out)
-    assert set(out) >= {"converged", "iterations", "residual", "markers", "cavity_volumes"}
-    assert out["converged"] and len(out["cavity_volumes"]) == 12 and len(out["markers"]["tip"]) == 3
-    assert out["markers"]["tip"][1] < arm_robot.markers[-1].position[1] - 1e-3  # cavity_2 at +y: bends to -y
-    assert main(["modes", toml, "-n", "4", "--json"]) == 0
-    f = json.loads(capsys.readouterr().out)["frequencies_hz"]
-    assert len(f) == 4 and np.all(np.diff(f) >= 0) and 0.3 < f[0] < 10
-    assert main(["linearize", toml, "--out", str(tmp_path / "lin.mat")]) == 0
-    lin = sj.load_linearization(tmp_path / "lin.mat")
-    assert lin.H.shape == (12, lin.n) and lin.C.shape == (12, 2 * lin.n)
-    # H = dV/dq is translation invariant: the net pressure force on a closed cavity is zero
-    full = np.zeros((12, 3 * len(lin.rest)))
-    full[:, lin.free_dofs] = lin.H.toarray()
-    net = full.reshape(12, -1, 3).sum(axis=1)
-    assert np.abs(net).max() < 1e-10 * np.abs(full).sum(axis=1).max()

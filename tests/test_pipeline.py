@@ -37,3 +37,24 @@ def test_stage_cache_resume_and_invalidation(tmp_path):
     c5 = StageCache(tmp_path, "other-source")  # new code (source hash in the base key): recompute
     c5.run("a", {"x": 2}, stage("a", 10))
     assert calls[-1] == "a"
+
+
+def test_stage_cache_recomputes_a_result_whose_file_is_gone(tmp_path):
+    """``valid``: the snapshot stage's result names a file that the pipeline removes after the POD; when the
+    reduction must be recomputed, the snapshots are made again instead of failing on a missing file."""
+    f = tmp_path / "snaps.h5"
+    calls = []
+
+    def make():
+        calls.append(1)
+        f.write_bytes(b"x")
+        return {"path": str(f)}
+
+    c = StageCache(tmp_path / "cache", "base")
+    ok = lambda r: (tmp_path / "snaps.h5").is_file()  # noqa: E731
+    c.run("snapshots", {}, make, valid=ok)
+    c.run("snapshots", {}, make, valid=ok)
+    assert calls == [1] and c.cached["snapshots"]
+    f.unlink()
+    c.run("snapshots", {}, make, valid=ok)
+    assert calls == [1, 1] and not c.cached["snapshots"] and f.is_file()

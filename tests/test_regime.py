@@ -53,18 +53,26 @@ def test_single_cavity_response_matches_arm_paper(arm):
         assert max(np.delete(s["segment_bend_deg"], k)) < 0.5 * s["segment_bend_deg"][k]  # ... the others less
         assert s["min_J"] > 0.3 and s["max_principal_stretch"] < 3.0  # Dragon Skin 30 breaks at stretch 4.64
         assert 0 < s["cavity_volume_change"][name] < 2.0
+        assert eq.converged and np.min(np.asarray(model.element_jacobians(eq.u))) > 0
+
+
+@pytest.mark.slow
+def test_every_cavity_alone_at_max_pressure_converges(arm):
+    """All 12 cavities alone at max_pressure (the default run checks one per segment in
+    test_single_cavity_response_matches_arm_paper; the four columns are rotations of each other)."""
+    robot, model, rest, lin = arm
+    for i in range(model.m):
+        z = np.zeros(model.m)
+        z[i] = robot.max_pressures[i]
+        eq = sj.solve_equilibrium(model, None, z, u0=rest.u)
+        assert eq.converged and np.min(np.asarray(model.element_jacobians(eq.u))) > 0
 
 
 def test_workspace_converges_and_curls_by_centimetres(arm):
-    """Equilibria across the workspace: every cavity alone at max_pressure, the curled pose (>= 10 cm), and the
-    circle's feedforward pressures, none with an inverted element."""
+    """Equilibria across the workspace: the curled pose (>= 10 cm) and the circle's feedforward pressures, none
+    with an inverted element (every cavity alone: the slow test above, one per segment in the default run)."""
     robot, model, rest, lin = arm
     zmax = robot.max_pressures
-    for i in range(model.m):
-        z = np.zeros(model.m)
-        z[i] = zmax[i]
-        eq = sj.solve_equilibrium(model, None, z, u0=rest.u)
-        assert eq.converged and np.min(np.asarray(model.element_jacobians(eq.u))) > 0
     zc = X.curled_pressures(lin, z_max=zmax, fraction=1.0)
     assert np.all((zc >= 0) & (zc <= zmax)) and np.count_nonzero(zc) == 6
     eq = sj.solve_equilibrium(model, None, zc, u0=rest.u)

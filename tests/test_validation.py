@@ -173,6 +173,13 @@ def test_robot_toml_errors(tmp_path):
     p.write_text(text.replace("max_pressure = 20e3", "max_pressure = 20e3\npressure_gain = 0"))
     with pytest.raises(sj.RobotConfigError, match=r"pressure_gain must be in \(0, 100\)"):
         sj.load_robot(p)
+    p.write_text(text.replace("units = ", "element = 'P2'\nunits = ") if "units = " in text else
+                 text.replace("[mesh]\n", "[mesh]\nelement = 'P2'\n"))
+    with pytest.raises(sj.RobotConfigError, match=r"element = 'P2' .* not implemented yet"):
+        sj.load_robot(p)
+    p.write_text(text.replace("[mesh]\n", "[mesh]\nelement = 'Q1'\n"))
+    with pytest.raises(sj.RobotConfigError, match=r"element must be 'P1' or 'P2'"):
+        sj.load_robot(p)
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
@@ -192,3 +199,70 @@ def test_cli_equilibrium_json(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["converged"] and set(out["markers"]) == {"top"} and out["cavity_volumes"]["c"] > 8e-6
     assert (tmp_path / "q.vtu").exists()
+
+
+def _one_line_error(capsys, *needles):
+    err = capsys.readouterr().err
+    lines = err.splitlines()
+    assert err and not err.startswith("\n") and len(lines) == 1, err
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    return lines[0]
+
+
+def test_cli_checks_arguments_before_loading_anything(tmp_path, capsys):
+    """Bad numbers and missing input files fail in well under a second (before the mesh is read), one line each."""
+    import time
+
+    p = robot_file(tmp_path)
+    sched = tmp_path / "s.csv"
+    sched.write_text("time_s,c\n0,0\n0.1,10\n")
+    cases = [
+        (["modes", str(p), "-n", "0"], ["-n must be > 0"]),
+        (["simulate", str(p), "--schedule", str(sched), "--duration", "-1", "--dt", "0.01", "--out", "o.csv"],
+         ["--duration must be > 0, got -1"]),
+        (["simulate", str(p), "--schedule", str(tmp_path / "none.csv"), "--duration", "1", "--dt", "0.01",
+          "--out", "o.csv"], ["schedule not found", "none.csv"]),
+        (["simulate", str(p), "--schedule", str(sched), "--duration", "0.1", "--dt", "1", "--out", "o.csv"],
+         ["--dt 1 s is longer than --duration 0.1 s"]),
+        (["equilibrium", str(tmp_path / "nope.toml")], ["robot TOML not found"]),
+        (["equilibrium", str(p), "--pressure", "c"], ["NAME=VALUE"]),
+        (["record", str(p), "--schedule", str(sched), "--duration", "1", "--out", "r.csv", "--dropout", "1.5"],
+         ["--dropout"]),
+        (["experiment", str(p), "--controller", str(tmp_path / "c.npz"), "--task", "to-rest"],
+         ["controller file not found"]),
+    ]
+    for argv, needles in cases:
+        t0 = time.perf_counter()
+        assert main(argv) == 2, argv
+        assert time.perf_counter() - t0 < 1.0, argv
+        line = _one_line_error(capsys, *needles)
+        assert line.startswith(f"softjax {argv[0]}: error: "), line
+
+
+def test_cli_warns_on_pressure_units_and_limits(tmp_path, capsys):
+    """kPa numbers read as Pa warn and name the option; values above max_pressure name the limit and say that they
+    were clipped, the same in equilibrium and simulate."""
+    p = robot_file(tmp_path)  # max_pressure 20 kPa
+    assert main(["equilibrium", str(p), "--pressure", "c=15", "--json"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: --pressure: the largest pressure is 15 Pa" in err and "write e.g. c=15kPa" in err
+    assert main(["equilibrium", str(p), "--pressure", "c=90kPa", "--json"]) == 0
+    captured = capsys.readouterr()
+    assert "c up to 90 kPa > max_pressure 20 kPa: clipped to max_pressure" in captured.err
+    clipped = json.loads(captured.out)["cavity_volumes"]["c"]
+    assert main(["equilibrium", str(p), "--pressure", "c=20kPa", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["cavity_volumes"]["c"] == pytest.approx(clipped, rel=1e-12)
+
+    sched = tmp_path / "kpa.csv"
+    sched.write_text("time_s,c\n0,0\n0.02,15\n")  # kPa numbers in a file read as Pa
+    base = ["simulate", str(p), "--schedule", str(sched), "--duration", "0.04", "--dt", "0.01", "--model", "linear",
+            "--quiet", "--out", str(tmp_path / "m.csv")]
+    assert main(base) == 0
+    err = capsys.readouterr().err
+    assert "warning:" in err and "15 Pa" in err and "--pressure-units kPa" in err
+    assert main(base + ["--pressure-units", "kPa"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    sched.write_text("time_s,c\n0,0\n0.02,30\n")
+    assert main(base + ["--pressure-units", "kPa"]) == 0
+    assert "c up to 30 kPa > max_pressure 20 kPa: clipped to max_pressure" in capsys.readouterr().err
