@@ -23,6 +23,15 @@ def kabsch(P, Q, w=None):
     return R, qc - R @ pc
 
 
+def _kabsch_np(P, Q):
+    """:func:`kabsch` with unit weights in NumPy (no JAX dispatch: the offset grid search calls it ~100 times)."""
+    pc, qc = P.mean(0), Q.mean(0)
+    U, _, Vt = np.linalg.svd((P - pc).T @ (Q - qc))
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, 1.0 if d == 0 else d]) @ U.T
+    return R, qc - R @ pc
+
+
 def rotation_matrix(w):
     """Rodrigues: rotation by |w| rad about w/|w| (numpy or jax arrays)."""
     import jax.numpy as jnp
@@ -92,7 +101,7 @@ def estimate_frame_and_offset(times, measured, Ysim, dt, *, max_offset=0.5, step
         if not rigid:
             R, t = np.eye(3), np.zeros(3)
         elif can_rotate:
-            R, t = (np.asarray(a) for a in kabsch(P, Q))
+            R, t = _kabsch_np(P, Q)
         else:
             R, t = np.eye(3), (Q - P).mean(0)
         res = np.sqrt(np.mean(np.sum((P @ R.T + t - Q) ** 2, axis=1)))

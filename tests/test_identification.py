@@ -82,6 +82,14 @@ def test_kabsch_rotation_vector_and_offset_estimate():
     Q = P @ R.T + np.array([0.01, -0.02, 0.005])
     R2, t2 = idn.kabsch(P, Q)
     np.testing.assert_allclose(R2, R, atol=1e-12)
+    from identification.registration import _kabsch_np  # the offset search's NumPy twin
+
+    for QQ in (Q, Q * np.array([1.0, 1.0, -1.0])):  # also a reflected cloud: still a proper rotation
+        Rn, tn = _kabsch_np(P, QQ)
+        Rj, tj = idn.kabsch(P, QQ)
+        np.testing.assert_allclose(Rn, Rj, atol=1e-12)
+        np.testing.assert_allclose(tn, tj, atol=1e-12)
+        assert np.linalg.det(Rn) == pytest.approx(1.0)
     # time offset: a decaying oscillation sampled with a shift of 0.05 s, in a rotated frame
     dt = 0.002
     tt = np.arange(0, 3, dt)
@@ -106,7 +114,7 @@ def test_identified_toml_keeps_the_file_usable(tmp_path):
 
 def _schedules(names):
     """Informative schedules (several cavities, multi-step): release from an actuated pose, steps to others."""
-    t = np.array([0.0, 0.4, 1.6, 2.8, 4.0])
+    t = np.array([0.0, 0.4, 1.2, 2.0, 2.6])
     a = sj.PressureSchedule.from_dict(t, {names[0]: [30e3, 0, 0, 20e3, 0], names[5]: [0, 0, 25e3, 0, 0],
                                           names[10]: [0, 30e3, 0, 0, 30e3]}, names)
     return a
@@ -117,7 +125,7 @@ TRUTH = {"alpha": 0.6, "beta": 0.006, "young_modulus": 4.5e5}
 
 def _recording(arm_model):
     names = arm_model.cavity_names
-    return idn.synthesize_recording(arm_model, _schedules(names), 5.0, frame_offset=(2, -1, 3, 5, -3, 10),
+    return idn.synthesize_recording(arm_model, _schedules(names), 3.2, frame_offset=(2, -1, 3, 5, -3, 10),
                                     time_offset=0.05, parameters=TRUTH, dt=2e-3)
 
 
@@ -126,7 +134,7 @@ START = {"alpha": 1.5, "beta": 0.015, "young_modulus": 9e5}
 
 @pytest.fixture(scope="module")
 def recording(arm_model):
-    """Synthetic 5 s, 120 Hz recording: 0.2 mm noise, 2 % gaps, rotated and shifted frame, 0.05 s clock offset,
+    """Synthetic 3.2 s, 120 Hz recording: 0.2 mm noise, 2 % gaps, rotated and shifted frame, 0.05 s clock offset,
     pressure log at 50 Hz, simulated by the full-order trapezoidal model at 2 ms."""
     return _recording(arm_model)
 
