@@ -449,7 +449,8 @@ def plot_experiment(res: ExperimentResult, path, *, title: str | None = None):
     for i in range(m_in):
         ax[2].step(res.sample_times, zc.reshape(len(zc), -1)[:, i] / 1e3, where="post", lw=0.8, color=colors[i],
                    label=names[i].replace("cavity_", "c"))
-    ax[2].legend(ncol=6 if m_in > 6 else m_in, fontsize=6.5, title="cavity", title_fontsize=7, loc="upper right")
+    ax[2].legend(ncol=2 if m_in > 6 else 1, fontsize=6.5, title="cavity", title_fontsize=7, loc="upper left",
+                 bbox_to_anchor=(1.005, 1.0), borderaxespad=0.0)  # outside the axes: no trace hidden
     ax[2].set_ylabel("closed-loop pressures [kPa]")
     ax[2].set_xlabel("time [s]")
     m = res.metrics

@@ -82,6 +82,7 @@ class StageCache:
         self.keys: dict = {}
         self.timings: dict = {}
         self.cached: dict = {}
+        self._inner = 0.0  # seconds spent in stages run inside the current one (not counted twice)
 
     def key(self, name, settings, deps=()):
         h = hashlib.sha256(json.dumps([self.base, name, settings, [self.keys[d] for d in deps]], sort_keys=True,
@@ -106,8 +107,13 @@ class StageCache:
             except Exception:  # noqa: BLE001 — a truncated file from a killed run: recompute
                 path.unlink(missing_ok=True)
         print(f"[{time.strftime('%H:%M:%S')}] {name} ...", flush=True)
-        res = fn()
-        seconds = time.perf_counter() - t
+        outer, self._inner = self._inner, 0.0
+        try:
+            res = fn()
+        finally:
+            elapsed = time.perf_counter() - t
+            seconds = elapsed - self._inner  # a stage run inside fn() reports its own time
+            self._inner = outer + elapsed
         tmp = path.with_suffix(".tmp")
         with gzip.open(tmp, "wb", compresslevel=1) as f:  # results are mostly float arrays: ~2x smaller
             pickle.dump((res, seconds), f, protocol=pickle.HIGHEST_PROTOCOL)
@@ -608,10 +614,18 @@ def _identification_sentence(idr) -> str:
     return text
 
 
-def _controller_comparison_sentence(idr) -> str:
+def _controller_comparison_sentence(idr, nominal_input_weight=None) -> str:
     cl = idr["closed_loop"]
     a, b = cl["nominal_controller"]["closed_loop"]["itae"], cl["identified_controller"]["closed_loop"]["itae"]
     d = 100 * (b / a - 1)
+    w_id = idr.get("controller_identified", {}).get("input_weight")
+    if nominal_input_weight and w_id and w_id > nominal_input_weight and d > 0:
+        return (f"The controller from the identified model is worse on the 'real' arm (ITAE {d:+.0f} %) although its "
+                f"model is closer to the arm: the LMI certified the identified model's LQR gain only at input weight "
+                f"{w_id:g} (the nominal one at {nominal_input_weight:g}), i.e. a much weaker gain (the synthesis raises "
+                "the weight x10 until the certificate holds). The identified arm has less stiffness damping (beta "
+                f"{idr['fit'].get('beta', float('nan')):.3g} vs {idr['nominal']['beta']:.3g} s): the certificate, not "
+                "the model error, limits the gain here.")
     if abs(d) < 2:
         return (f"Both controllers perform alike on the 'real' arm (ITAE {d:+.1f} %): the nominal model is close "
                 "enough here, and the certified gains are modest, so the identification matters little for this step.")
@@ -780,7 +794,7 @@ def _report(m, mesh) -> str:
         *[f"| {k.replace('_', ' ')} | {r['closed_loop']['itae'] * 1e3:.4g} | "
           f"{_fmt(r['closed_loop']['settling_time_s'], '{:.2f}')} | {pct(r['improvement_percent']['itae'])} |"
           for k, r in idr["closed_loop"].items()],
-        "", _controller_comparison_sentence(idr),
+        "", _controller_comparison_sentence(idr, c.get("input_weight")),
         "", "![fit](identification_fit.png)", "", "![identified](identified_to_rest.png)", "",
         "## Run time (2-core VM unless stated)", "",
         "| stage | s when computed | from cache in this run |", "|---|---|---|",

@@ -58,3 +58,21 @@ def test_stage_cache_recomputes_a_result_whose_file_is_gone(tmp_path):
     f.unlink()
     c.run("snapshots", {}, make, valid=ok)
     assert calls == [1, 1] and not c.cached["snapshots"] and f.is_file()
+
+
+def test_stage_cache_does_not_count_a_nested_stage_twice(tmp_path):
+    import time
+
+    c = StageCache(tmp_path, "base")
+
+    def inner():
+        time.sleep(0.2)
+        return 1
+
+    def outer():
+        c.run("inner", {}, inner)
+        time.sleep(0.1)
+        return 2
+
+    c.run("outer", {}, outer)
+    assert 0.2 <= c.timings["inner"] < 0.3 and 0.1 <= c.timings["outer"] < 0.2
