@@ -454,6 +454,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_identify)
 
+    s = sub.add_parser("design-experiment", help="propose a pressure schedule that makes E, alpha, beta identifiable "
+                                                 "(predicted Cramér-Rao sigma)")
+    s.add_argument("robot", help="robot TOML")
+    s.add_argument("--duration", type=float, required=True, help="recording length, s")
+    s.add_argument("--out", required=True, help="schedule CSV (time_s,<actuator>,... in Pa)")
+    s.add_argument("--valve-bandwidth", type=float, default=15.0, help="highest frequency the valves follow, Hz")
+    s.add_argument("--amplitude-fraction", type=float, default=0.1,
+                   help="peak pressure as a fraction of the smallest max_pressure (small motions: the fit's model "
+                        "is the linearization about rest)")
+    s.add_argument("--fit", default="alpha,beta,young_modulus")
+    s.add_argument("--noise-mm", type=float, default=0.2, help="marker noise per coordinate, mm")
+    s.add_argument("--rate", type=float, default=120.0, help="marker rate, Hz")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    s.set_defaults(func=cmd_design_experiment)
+
     s = sub.add_parser("mesh", help="generate meshes (needs gmsh: pip install 'softjax[mesh]')")
     msub = s.add_subparsers(dest="what", required=True)
     a = msub.add_parser("arm", help="the 3-segment, 12-cavity ribbed arm")
@@ -703,7 +719,7 @@ def cmd_identify(args):
 
 
 # argument checks that run before any file is read or model built (option name, condition)
-_POSITIVE = {"duration": "--duration", "dt": "--dt", "n": "-n", "vtu_stride": "--vtu-stride", "stride": "--stride",
+_POSITIVE = {"duration": "--duration", "valve_bandwidth": "--valve-bandwidth", "dt": "--dt", "n": "-n", "vtu_stride": "--vtu-stride", "stride": "--stride",
              "batch": "--batch", "rate": "--rate", "log_rate": "--log-rate", "period": "--period",
              "max_iter": "--max-iter", "n_modes": "--n-modes", "max_rank": "--max-rank", "input_weight": "--input-weight",
              "position_scale": "--position-scale", "radius": "--radius", "size": "--size"}
@@ -740,6 +756,37 @@ def check_arguments(args) -> None:
                 raise SoftjaxError(f"{what} not found: {path}")
     for item in getattr(args, "pressure", None) or []:
         parse_pressure(item)
+
+
+def cmd_design_experiment(args):
+    from identification.design import PARAMETERS, design_experiment  # noqa: I001
+
+    from .errors import SoftjaxError
+    from .fem import FEModel
+    from .robot import load_robot
+
+    fit = [f.strip() for f in args.fit.split(",")]
+    if [f for f in fit if f not in PARAMETERS]:
+        raise SoftjaxError(f"--fit {args.fit}: choose from {', '.join(PARAMETERS)}")
+    if not 0 < args.amplitude_fraction <= 1:
+        raise SoftjaxError(f"--amplitude-fraction must be in (0, 1], got {args.amplitude_fraction:g}")
+    model = FEModel.from_robot(load_robot(args.robot))
+    d = design_experiment(model, args.duration, valve_bandwidth_hz=args.valve_bandwidth,
+                          amplitude_fraction=args.amplitude_fraction, fit=fit, noise_m=args.noise_mm * 1e-3,
+                          rate=args.rate, progress=not args.json)
+    d.schedule.to_csv(args.out)
+    if args.json:
+        _print_json(d.to_json())
+    else:
+        def line(label, p):
+            return (f"{label:28s} " + "  ".join(f"sigma({k}) {100 * v:6.3g} %" for k, v in p["std"].items())
+                    + "   " + "  ".join(f"corr({k}) {v:+.3f}" for k, v in p["correlation"].items()))
+        print(line(f"proposed: {d.name}", d.predicted))
+        print(line("plain steps, same length", d.baseline))
+        if d.predicted["not_identifiable"]:
+            print(f"still not separately identifiable (|corr| > 0.95): {', '.join(d.predicted['not_identifiable'])}")
+    print(f"wrote {args.out} ({d.name}, {args.duration:g} s, pressures in Pa)", file=sys.stderr)
+    return 0
 
 
 def main(argv=None) -> int:

@@ -216,3 +216,29 @@ def test_identified_toml_chain_to_a_certified_controller(tmp_path, arm_model, ar
     lin_id = sj.linearize(mid, sj.solve_equilibrium(mid).u)
     np.testing.assert_allclose(ctrl.rom.A, sj.reduce_linearization(lin_id, V, 10).A, rtol=1e-6, atol=1e-8)
     assert not np.allclose(ctrl.rom.A, sj.reduce_linearization(lin, V, 10).A, rtol=1e-3)
+
+
+def test_predicted_cramer_rao_sigma_matches_the_fit(arm_model, recording, coarse_fit):
+    """identification.predicted_uncertainty (no recording: the schedule alone, all markers visible, frame and clock as
+    nuisance), evaluated at the fitted values, predicts the standard errors the fit reports on the actual noisy
+    recording (2 % gaps) within 10 % (measured: 3 %)."""
+    rec, log = recording
+    pred = idn.predicted_uncertainty(arm_model, _schedules(arm_model.cavity_names), 3.2,
+                                     parameters={k: coarse_fit.values[k] for k in TRUTH},
+                                     noise_m=2e-4, rate=120.0)
+    for k in TRUTH:
+        fit_rel = coarse_fit.std[k] / coarse_fit.values[k]
+        assert pred["std"][k] == pytest.approx(fit_rel, rel=0.1), (k, pred["std"][k], fit_rel)
+    assert pred["not_identifiable"] == ["alpha,beta"] and coarse_fit.not_identifiable == ["alpha,beta"]
+
+
+@pytest.mark.slow
+def test_designed_experiment_separates_alpha_and_beta(arm_model):
+    """design-experiment on the shipped arm_coarse: the proposed schedule makes alpha and beta separately
+    identifiable (|corr| < 0.95) where a plain step schedule of the same length does not, with smaller sigma."""
+    d = idn.design_experiment(arm_model, 4.0)
+    assert not d.predicted["not_identifiable"] and abs(d.predicted["correlation"]["alpha,beta"]) < 0.95
+    assert abs(d.baseline["correlation"]["alpha,beta"]) > 0.95
+    assert d.predicted["std"]["alpha"] < 0.5 * d.baseline["std"]["alpha"]
+    assert d.predicted["std"]["beta"] < 0.5 * d.baseline["std"]["beta"]
+    assert np.all(d.schedule.values >= 0) and np.all(d.schedule.values <= 0.1 * arm_model.robot.max_pressures + 1e-9)

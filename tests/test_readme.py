@@ -48,6 +48,7 @@ def test_readme_command_line_examples(monkeypatch, tmp_path, capsys):
         assert main(argv) == 0, c
         cap = capsys.readouterr()
         assert "warning" not in cap.err, cap.err  # the pressures are in range and in the stated unit
+        assert not cap.out.startswith("\n") and not cap.err.startswith("\n")  # (meshio's .msh probe printed one)
         outs[c[1]] = cap.out
     robot = sj.load_robot(ROOT / "meshes" / "arm_coarse.toml")
     eq = json.loads(outs["equilibrium"])  # section 4: one JSON object on stdout

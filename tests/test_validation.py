@@ -231,6 +231,8 @@ def test_cli_checks_arguments_before_loading_anything(tmp_path, capsys):
          ["--dropout"]),
         (["experiment", str(p), "--controller", str(tmp_path / "c.npz"), "--task", "to-rest"],
          ["controller file not found"]),
+        (["design-experiment", str(p), "--duration", "4", "--out", "d.csv", "--valve-bandwidth", "0"],
+         ["--valve-bandwidth must be > 0"]),
     ]
     for argv, needles in cases:
         t0 = time.perf_counter()
