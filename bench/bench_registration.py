@@ -43,20 +43,22 @@ def main():
 
     numpy_kabsch = reg._kabsch_np
     rows = {}
-    for label, impl in (("NumPy Kabsch (now)", numpy_kabsch),
-                        ("JAX kabsch, eager (before)", lambda P, Q: tuple(np.asarray(x) for x in reg.kabsch(P, Q)))):
+    # the JAX path first, cold: the frames that fall outside the simulated span change with the offset, so every
+    # candidate has another point count and eager JAX compiles each op for each new shape (once per process)
+    for label, impl in (("JAX kabsch, eager (before)", lambda P, Q: tuple(np.asarray(x) for x in reg.kabsch(P, Q))),
+                        ("NumPy Kabsch (now)", numpy_kabsch)):
         reg._kabsch_np = impl
-        run()  # warm-up (JAX compiles its primitives on first use)
-        ts, res = zip(*[run() for _ in range(a.repeat)])
-        rows[label] = (min(ts), res[0])
+        cold, res = run()
+        ts = [run()[0] for _ in range(a.repeat)]
+        rows[label] = (cold, min(ts), res)
     reg._kabsch_np = numpy_kabsch
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores")
-    print("| implementation | one grid search (121 offsets) | offset found (s) | rms (mm) |")
-    print("|---|---|---|---|")
-    for label, (t, res) in rows.items():
-        print(f"| {label} | {t * 1e3:.1f} ms | {res[2]:.4f} | {res[3] * 1e3:.3f} |")
+    print("| implementation | first grid search in the process (121 offsets) | later ones | offset found (s) | rms (mm) |")
+    print("|---|---|---|---|---|")
+    for label, (c, t, res) in rows.items():
+        print(f"| {label} | {c * 1e3:.0f} ms | {t * 1e3:.1f} ms | {res[2]:.4f} | {res[3] * 1e3:.3f} |")
     a_, b_ = rows.values()
-    print(f"speed-up {b_[0] / a_[0]:.0f}x; same result: {abs(a_[1][2] - b_[1][2]) < 1e-12}")
+    print(f"speed-up first {a_[0] / b_[0]:.0f}x, later {a_[1] / b_[1]:.1f}x; same result: {abs(a_[2][2] - b_[2][2]) < 1e-12}")
 
 
 if __name__ == "__main__":

@@ -189,6 +189,18 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
         if list(r.pressures.actuator_names) != list(model.cavity_names):
             raise SoftjaxError(f"{r.name}: pressure log actuators {list(r.pressures.actuator_names)} differ from the "
                                f"robot's {model.cavity_names}")
+        if not np.any(mk.visible):
+            raise SoftjaxError(f"{r.name}: no marker is visible in any frame (nothing to fit)")
+        # the log must cover the marker span (on the pressure clock, within the offset search): a zero-order hold
+        # past its end would silently hold the last pressures
+        slack = max_offset if (time_offset == "auto" or isinstance(time_offset, (list, tuple))) else 0.0
+        shift = 0.0 if isinstance(time_offset, (str, list, tuple)) else float(time_offset)
+        t_mk = mk.times[np.any(mk.visible, axis=1)]
+        t_log = r.pressures.times
+        if t_log[-1] < t_mk[-1] + shift - slack - 1e-9 or t_log[0] > t_mk[0] + shift + slack + 1e-9:
+            raise SoftjaxError(f"{r.name}: the pressure log ({t_log[0]:.3g}-{t_log[-1]:.3g} s) does not cover the "
+                               f"markers ({t_mk[0]:.3g}-{t_mk[-1]:.3g} s on their clock"
+                               + (f", +{shift:g} s offset" if shift else "") + ")")
     reduced = simulator == "reduced"
     if reduced:
         ro = ReducedRollout(model, dt, reference=RolloutParams(p0["young_modulus"], robot.poisson_ratio,

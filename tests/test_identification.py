@@ -242,3 +242,50 @@ def test_designed_experiment_separates_alpha_and_beta(arm_model):
     assert d.predicted["std"]["alpha"] < 0.5 * d.baseline["std"]["alpha"]
     assert d.predicted["std"]["beta"] < 0.5 * d.baseline["std"]["beta"]
     assert np.all(d.schedule.values >= 0) and np.all(d.schedule.values <= 0.1 * arm_model.robot.max_pressures + 1e-9)
+
+
+def test_fit_input_errors_are_one_line_and_early(arm_model):
+    """Bad inputs name the recording and the problem before any simulation: markers of another robot, a pressure log
+    that ends before the markers do, a recording where no marker is ever visible."""
+    import time
+
+    names = arm_model.cavity_names
+    t = np.arange(0, 2.0, 1 / 120)
+    P = np.tile(np.asarray(arm_model.marker_rest)[None], (t.size, 1, 1))
+    good = idn.MarkerRecording(t, P, list(arm_model.marker_names), "good")
+    log = sj.PressureSchedule.from_dict([0.0, 2.1], {names[0]: [0.0, 1e4]}, names)
+    short = sj.PressureSchedule.from_dict([0.0, 1.0], {names[0]: [0.0, 1e4]}, names)
+    other = idn.MarkerRecording(t, P, ["a", "b", "c", "d"], "other robot")
+    dark = idn.MarkerRecording(t, np.full_like(P, np.nan), list(arm_model.marker_names), "dark")
+    cases = [([idn.Recording(other, log, "other robot")], "missing markers"),
+             ([idn.Recording(good, short, "short log")], r"short log: the pressure log \(0-1 s\) does not cover"),
+             ([idn.Recording(dark, log, "dark")], "dark: no marker is visible")]
+    for recs, msg in cases:
+        t0 = time.perf_counter()
+        with pytest.raises(sj.SoftjaxError, match=msg) as ei:
+            idn.fit_parameters(arm_model, recs, time_offset=0.0, progress=False)
+        assert "\n" not in str(ei.value) and time.perf_counter() - t0 < 2.0
+
+
+@pytest.mark.slow
+def test_several_recordings_in_one_fit(arm_model):
+    """Two sessions (different schedules, mocap frames and clock offsets) fitted together: shared E, alpha, beta, a
+    frame and an offset per recording, one covariance; each session's frame and offset recovered."""
+    names = arm_model.cavity_names
+    s1 = sj.PressureSchedule.from_dict([0.0, 0.4, 1.4], {names[0]: [30e3, 0, 20e3], names[10]: [0, 25e3, 0]}, names)
+    s2 = sj.PressureSchedule.from_dict([0.0, 0.5, 1.5], {names[5]: [0, 30e3, 0], names[2]: [20e3, 0, 30e3]}, names)
+    geo = [((2, -1, 3, 5, -3, 10), 0.05), ((-1, 2, 0.5, -4, 6, 2), 0.12)]
+    recs = []
+    for k, (s, (frame, off)) in enumerate(zip((s1, s2), geo)):
+        rec, log = idn.synthesize_recording(arm_model, s, 2.5, frame_offset=frame, time_offset=off, parameters=TRUTH,
+                                            dt=2e-3, seed=k)
+        recs.append(idn.Recording(rec, log, f"session {k + 1}"))
+    res = idn.fit_parameters(arm_model, recs, initial=START, progress=False, max_iter=80)
+    assert res.converged
+    for k in TRUTH:
+        assert abs(res.values[k] - TRUTH[k]) <= 3 * res.std[k], (k, res.values[k], res.std[k])
+    assert abs(res.values["young_modulus"] / TRUTH["young_modulus"] - 1) < 0.02
+    for (frame, off), T, tau in zip(geo, res.transforms, res.time_offsets):
+        assert abs(tau - off) < 0.2 / 120
+        np.testing.assert_allclose(T["rotation_deg"], frame[:3], atol=0.3)
+        np.testing.assert_allclose(T["translation_m"], np.asarray(frame[3:]) * 1e-3, atol=0.3e-3)
