@@ -25,6 +25,8 @@ import numpy as np
 from softjax.errors import SoftjaxError
 from softjax.schedule import PressureSchedule
 
+from .registration import _interp
+
 __all__ = ["predicted_uncertainty", "step_schedule", "multisine_schedule", "chirp_schedule", "design_experiment",
            "ExperimentDesign"]
 
@@ -67,11 +69,7 @@ def predicted_uncertainty(model, schedule: PressureSchedule, duration: float, *,
 
     def markers(par):
         p = RolloutParams(par["young_modulus"], robot.poisson_ratio, robot.density, par["alpha"], par["beta"])
-        Y = np.asarray(ro(p, Z))  # (T+1, k, 3) on t = j dt
-        s = t_mk / dt
-        i = np.clip(np.floor(s).astype(int), 0, T - 1)
-        w = (s - i)[:, None, None]
-        return (1 - w) * Y[i] + w * Y[i + 1]
+        return _interp(np.asarray(ro(p, Z)), dt, t_mk)  # (T+1, k, 3) on t = j dt -> marker times
 
     Y0 = markers(nominal)
     cols, h = [], 1e-3
@@ -107,15 +105,14 @@ def _cavities(model, cavities):
     names = list(model.cavity_names)
     if cavities is None:  # one cavity per segment, each in another column (the shipped examples' choice)
         k = 4 if len(names) % 4 == 0 and len(names) >= 4 else 1
-        cavities = [names[s * k + (s * 1) % k] for s in range(len(names) // k)] if k > 1 else names[:1]
+        cavities = [names[s * k + s % k] for s in range(len(names) // k)] if k > 1 else names[:1]
     unknown = [c for c in cavities if c not in names]
     if unknown:
         raise SoftjaxError(f"unknown cavities {unknown}; the robot has {names}")
     return list(cavities)
 
 
-def step_schedule(model, duration, *, amplitude, cavities=None, hold: float = 0.8, rate: float = 50.0,
-                  seed: int = 0) -> PressureSchedule:
+def step_schedule(model, duration, *, amplitude, cavities=None, hold: float = 0.8) -> PressureSchedule:
     """Plain multi-step schedule: every ``hold`` s one of the cavities (in turn) steps to ``amplitude`` Pa, the
     others to 0 (the kind of recording the README's demo uses)."""
     cav = _cavities(model, cavities)
@@ -129,8 +126,7 @@ def step_schedule(model, duration, *, amplitude, cavities=None, hold: float = 0.
 def multisine_schedule(model, duration, *, amplitude, band_hz, cavities=None, rate: float = 50.0, n_lines: int = 12,
                        seed: int = 0) -> PressureSchedule:
     """Multisine per cavity: ``n_lines`` log-spaced frequencies in ``band_hz`` = (f_lo, f_hi) with random phases
-    (Schroeder-like crest factor is not needed at these amplitudes), mapped to [0, amplitude] Pa, sampled (zero-order
-    hold) at ``rate`` Hz. ``f_hi`` is where the valves' bandwidth ends."""
+    (``seed``), mapped to [0, amplitude] Pa, sampled (zero-order hold) at ``rate`` Hz. ``f_hi`` is where the valves' bandwidth ends."""
     cav = _cavities(model, cavities)
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, duration + 1e-12, 1.0 / rate)
@@ -157,8 +153,7 @@ def resonant_schedule(model, duration, *, amplitude, frequencies_hz, cavities=No
     return PressureSchedule.from_dict(t, cols, model.cavity_names, source="resonant design")
 
 
-def chirp_schedule(model, duration, *, amplitude, band_hz, cavities=None, rate: float = 50.0,
-                   seed: int = 0) -> PressureSchedule:
+def chirp_schedule(model, duration, *, amplitude, band_hz, cavities=None, rate: float = 50.0) -> PressureSchedule:
     """Logarithmic chirp from f_lo to f_hi (Hz) on each cavity (staggered phases), mapped to [0, amplitude] Pa."""
     cav = _cavities(model, cavities)
     t = np.arange(0.0, duration + 1e-12, 1.0 / rate)
@@ -194,8 +189,6 @@ def design_experiment(model, duration: float, *, valve_bandwidth_hz: float = 15.
     """Propose the pressure schedule (steps, multisines or chirps within ``amplitude_fraction`` x the smallest
     max_pressure and up to ``valve_bandwidth_hz``) that minimises the predicted relative Cramér–Rao sigma of the
     worst-determined fitted parameter, among candidates whose |correlation| stays <= 0.95 where possible."""
-    from softjax.modes import lowest_modes
-
     if duration <= 0:
         raise SoftjaxError(f"duration must be > 0 s, got {duration}")
     if not 0 < amplitude_fraction <= 1:
@@ -207,18 +200,20 @@ def design_experiment(model, duration: float, *, valve_bandwidth_hz: float = 15.
                            f"{0.5 / dt:g} Hz (dt = {dt:g} s)")
     amp = amplitude_fraction * float(np.min(model.robot.max_pressures))
     ro = _rollout(model, dt, n_modes)
-    import softjax as sj
+    # natural frequencies from the rollout's reduced model: its basis holds the lowest modes, so Rayleigh-Ritz on it
+    # returns them (no second equilibrium / eigensolve)
+    _, Kr, Mr, _ = ro.reduced_matrices(ro.default_params())
+    from scipy.linalg import eigh
 
-    lin = sj.linearize(model, sj.solve_equilibrium(model).u)
-    f_modes, _ = lowest_modes(lin.K, lin.M, 6)
+    f_modes = np.sqrt(np.clip(eigh(np.asarray(Kr), np.asarray(Mr), eigvals_only=True), 0, None))[:6] / (2 * np.pi)
     f1 = float(f_modes[0])
-    cands = [("steps", step_schedule(model, duration, amplitude=amp, cavities=cavities, seed=seed))]
+    cands = [("steps", step_schedule(model, duration, amplitude=amp, cavities=cavities))]
     for hi in sorted({min(valve_bandwidth_hz, x * f1) for x in (1.5, 3.0, 6.0)}):
         band = (0.5 * f1, hi)
         cands.append((f"multisine {band[0]:.2g}-{band[1]:.3g} Hz",
                        multisine_schedule(model, duration, amplitude=amp, band_hz=band, cavities=cavities, seed=seed)))
         cands.append((f"chirp {band[0]:.2g}-{band[1]:.3g} Hz",
-                      chirp_schedule(model, duration, amplitude=amp, band_hz=band, cavities=cavities, seed=seed)))
+                      chirp_schedule(model, duration, amplitude=amp, band_hz=band, cavities=cavities)))
     distinct = [float(f_modes[0])] + [float(x) for x in f_modes[1:] if x > 1.5 * f_modes[0]]  # one per pair
     within = [x for x in distinct if x <= valve_bandwidth_hz]
     if len(within) >= 2:
@@ -226,7 +221,7 @@ def design_experiment(model, duration: float, *, valve_bandwidth_hz: float = 15.
                       resonant_schedule(model, duration, amplitude=amp, frequencies_hz=within[:2], cavities=cavities,
                                         seed=seed)))
         cands.append((f"resonant {within[1]:.3g} Hz + steps", _sum(
-            step_schedule(model, duration, amplitude=0.5 * amp, cavities=cavities, seed=seed),
+            step_schedule(model, duration, amplitude=0.5 * amp, cavities=cavities),
             resonant_schedule(model, duration, amplitude=0.5 * amp, frequencies_hz=within[1:2], cavities=cavities,
                               seed=seed))))
     results = []

@@ -182,8 +182,11 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
             raise SoftjaxError(f"initial {k} = {v!r} must be positive (parameters are fitted in log space)")
     lo_hi = {k: (p0[k] / 10.0, p0[k] * 10.0) for k in PARAMETERS}
     lo_hi.update(bounds or {})
+    offs = time_offset if isinstance(time_offset, (list, tuple)) else [time_offset] * len(recordings)
+    if len(offs) != len(recordings):
+        raise SoftjaxError(f"{len(offs)} time offsets for {len(recordings)} recordings")
     recs = []
-    for r in recordings:
+    for r, off in zip(recordings, offs):
         mk = r.markers.select(model.marker_names)
         recs.append(Recording(mk, r.pressures, r.name))
         if list(r.pressures.actuator_names) != list(model.cavity_names):
@@ -193,8 +196,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
             raise SoftjaxError(f"{r.name}: no marker is visible in any frame (nothing to fit)")
         # the log must cover the marker span (on the pressure clock, within the offset search): a zero-order hold
         # past its end would silently hold the last pressures
-        slack = max_offset if (time_offset == "auto" or isinstance(time_offset, (list, tuple))) else 0.0
-        shift = 0.0 if isinstance(time_offset, (str, list, tuple)) else float(time_offset)
+        slack, shift = (max_offset, 0.0) if off == "auto" else (0.0, float(off))
         t_mk = mk.times[np.any(mk.visible, axis=1)]
         t_log = r.pressures.times
         if t_log[-1] < t_mk[-1] + shift - slack - 1e-9 or t_log[0] > t_mk[0] + shift + slack + 1e-9:
@@ -216,7 +218,6 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
         return RolloutParams(phys["young_modulus"], robot.poisson_ratio, robot.density, phys["alpha"], phys["beta"])
 
     # ---- time grids, inputs, masks
-    offs = time_offset if isinstance(time_offset, (list, tuple)) else [time_offset] * len(recs)
     data = []
     for r, off in zip(recs, offs):
         t_end = r.markers.times[-1] + (max_offset if off == "auto" else float(off)) + 2 * dt

@@ -80,19 +80,19 @@ def _warn(args, text: str) -> None:
     print(f"softjax {args.command}: warning: {text}", file=sys.stderr)
 
 
-def _guard_pressures(args, robot, values, *, source: str, unit_hint: str, clip: bool = True):
-    """Loud pressures at the CLI edge: a likely unit mistake warns (naming how to fix it); values above an actuator's
-    max_pressure warn with the limit and are clipped to it (the same in equilibrium, simulate and record)."""
+def _guard_pressures(args, robot, sched, *, source: str, unit_hint: str, clip: bool = True):
+    """Loud pressures at the CLI edge (``sched``: a PressureSchedule): a likely unit mistake warns, naming how to fix
+    it; values above an actuator's max_pressure warn with the limit and are clipped to it
+    (:meth:`PressureSchedule.clipped`, the same in equilibrium, simulate and record) unless ``clip=False``."""
     from .schedule import pressure_limit_messages, pressure_unit_warning
 
-    values = np.asarray(values, dtype=np.float64)
-    w = pressure_unit_warning(values, robot.max_pressures)
+    w = pressure_unit_warning(sched.values, robot.max_pressures)
     if w:
         _warn(args, f"{source}: {w} {unit_hint}")
-    over = pressure_limit_messages(values, robot.actuator_names, robot.max_pressures)
+    over = pressure_limit_messages(sched.values, robot.actuator_names, robot.max_pressures)
     if over:
         _warn(args, f"{source}: {'; '.join(over)}: " + ("clipped to max_pressure" if clip else "not clipped"))
-    return np.minimum(values, robot.max_pressures) if clip else values
+    return sched.clipped(robot.max_pressures, warn=False) if clip else sched
 
 
 def _load(args):
@@ -104,9 +104,13 @@ def _load(args):
     z = robot.pressure_vector(dict(parse_pressure(p) for p in (args.pressure or [])))
     if np.any(z < 0):
         raise SoftjaxError("negative cavity pressures are not allowed (vacuum is not modelled)")
-    j = int(np.argmax(z)) if z.size else 0
-    z = z if not z.size else _guard_pressures(args, robot, z, source="--pressure",
-                         unit_hint=f"A value without a unit is in Pa; write e.g. {robot.actuator_names[j]}={z[j]:g}kPa.")
+    if z.size:
+        from .schedule import PressureSchedule
+
+        j = int(np.argmax(z))
+        hint = f"A value without a unit is in Pa; write e.g. {robot.actuator_names[j]}={z[j]:g}kPa."
+        z = _guard_pressures(args, robot, PressureSchedule.constant(z, robot.actuator_names), source="--pressure",
+                             unit_hint=hint).values[0]
     model = FEModel.from_robot(robot)
     g = (0.0, 0.0, 0.0) if args.no_gravity else robot.gravity
     return robot, model, z, np.asarray(g)
@@ -208,15 +212,12 @@ def cmd_simulate(args):
 
 def _schedule(args, robot, **kw):
     """--schedule read in --pressure-units, unit-checked and clipped to max_pressure (with a one-line warning)."""
-    import dataclasses
-
     from .schedule import PressureSchedule
 
     sched = PressureSchedule.from_csv(args.schedule, robot.actuator_names, units=args.pressure_units, **kw)
     hint = (f"The schedule is read in {args.pressure_units}; pass --pressure-units kPa (or mbar, bar) "
             "if it is written in another unit.")
-    values = _guard_pressures(args, robot, sched.values, source=str(args.schedule), unit_hint=hint)
-    return dataclasses.replace(sched, values=values)
+    return _guard_pressures(args, robot, sched, source=str(args.schedule), unit_hint=hint)
 
 
 def sim_material(robot):
@@ -681,7 +682,7 @@ def cmd_identify(args):
     for mk, pr in zip(args.markers, args.pressures):  # recordings are read and checked before the mesh
         m = idn.read_markers(mk, units=args.marker_units)
         p = idn.read_pressures(pr, robot.actuator_names, units=args.pressure_units)
-        _guard_pressures(args, robot, p.values, source=str(pr), clip=False,  # a measured log is not altered
+        _guard_pressures(args, robot, p, source=str(pr), clip=False,  # a measured log is not altered
                          unit_hint=f"The log is read in {args.pressure_units}; pass --pressure-units.")
         recs.append(idn.Recording(m, p, Path(mk).name))
     initial = {}

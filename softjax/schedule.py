@@ -123,16 +123,14 @@ class PressureSchedule:
         idx = np.searchsorted(self.times, t + 1e-12 * max(1.0, abs(self.duration)), side="right") - 1
         return self.values[np.clip(idx, 0, self.times.size - 1)]
 
-    def clipped(self, max_pressures) -> "PressureSchedule":
-        """Copy clipped to [0, max_pressure] per actuator, warning (once) if anything was clipped."""
-        mx = np.asarray(max_pressures, dtype=np.float64).reshape(1, -1)
-        over = self.values > mx
-        if np.any(over):
-            names = sorted({self.actuator_names[j] for j in np.where(over.any(axis=0))[0]})
-            warnings.warn(
-                f"{self.source}: pressures above max_pressure clipped for {', '.join(names)}", stacklevel=2
-            )
-        return dataclasses.replace(self, values=np.minimum(self.values, mx))
+    def clipped(self, max_pressures, *, warn: bool = True) -> "PressureSchedule":
+        """Copy clipped to [0, max_pressure] per actuator; ``warn``: a warning naming each limit exceeded (the CLI
+        reports :func:`pressure_limit_messages` itself)."""
+        mx = np.asarray(max_pressures, dtype=np.float64).reshape(-1)
+        over = pressure_limit_messages(self.values, self.actuator_names, mx)
+        if over and warn:
+            warnings.warn(f"{self.source}: {'; '.join(over)}: clipped to max_pressure", stacklevel=2)
+        return dataclasses.replace(self, values=np.minimum(self.values, mx[None, :]))
 
     # ------------------------------------------------------------------ constructors
     @classmethod

@@ -166,9 +166,14 @@ def test_schedule_errors_and_clipping(tmp_path):
     np.testing.assert_allclose(s.sample([0.0, 0.5, 1.0, 5.0]), [[0, 1e4], [0, 1e4], [0, 3e4], [0, 3e4]])
     s_lin = PressureSchedule.from_csv(p, names, units="kPa", interpolation="linear")
     np.testing.assert_allclose(s_lin.sample([0.5]), [[0, 2e4]])
-    with pytest.warns(UserWarning, match="clipped for b"):
+    with pytest.warns(UserWarning, match="b up to 30 kPa > max_pressure 20 kPa: clipped to max_pressure"):
         c = s.clipped([1e5, 2e4])
     assert c.values.max() == 2e4
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warn=False: the caller (the CLI) reports the limits itself
+        assert np.array_equal(s.clipped([1e5, 2e4], warn=False).values, c.values)
     s.to_csv(tmp_path / "back.csv")
     np.testing.assert_allclose(PressureSchedule.from_csv(tmp_path / "back.csv", names).values, s.values)
 

@@ -74,5 +74,9 @@ def test_stage_cache_does_not_count_a_nested_stage_twice(tmp_path):
         time.sleep(0.1)
         return 2
 
+    t = time.perf_counter()
     c.run("outer", {}, outer)
-    assert 0.2 <= c.timings["inner"] < 0.3 and 0.1 <= c.timings["outer"] < 0.2
+    total = time.perf_counter() - t
+    # each stage reports its own time; together they are the elapsed time, not more (sleeps may overshoot)
+    assert c.timings["inner"] >= 0.2 and c.timings["outer"] >= 0.1
+    assert c.timings["inner"] + c.timings["outer"] <= total + 1e-6
