@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 
-_PRESSURE_UNITS = {"pa": 1.0, "kpa": 1e3, "mbar": 100.0, "bar": 1e5}
 
 
 class _StdoutToStderr:
@@ -63,17 +62,12 @@ def _print_json(obj) -> None:
 def parse_pressure(text: str) -> tuple[str, float]:
     """'cavity_1=30000' (Pa) or with an explicit unit: 'cavity_1=30kPa', '300mbar', '30000Pa'."""
     from .errors import SoftjaxError
+    from .schedule import parse_pressure as _parse
 
     if "=" not in text:
         raise SoftjaxError(f"--pressure expects NAME=VALUE (Pa), got {text!r}")
     name, value = text.split("=", 1)
-    m = re.fullmatch(r"\s*([-+0-9.eE]+)\s*([A-Za-z]*)\s*", value)
-    if not m:
-        raise SoftjaxError(f"--pressure {name}: cannot parse value {value!r}")
-    unit = m.group(2).lower() or "pa"
-    if unit not in _PRESSURE_UNITS:
-        raise SoftjaxError(f"--pressure {name}: unknown unit {m.group(2)!r} (use Pa, kPa, mbar or bar)")
-    return name.strip(), float(m.group(1)) * _PRESSURE_UNITS[unit]
+    return name.strip(), _parse(value, what=f"--pressure {name.strip()}")
 
 
 def _warn(args, text: str) -> None:

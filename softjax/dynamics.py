@@ -95,7 +95,7 @@ class Trajectory:
 
     @property
     def tip(self) -> np.ndarray:
-        i = self.marker_names.index("tip") if "tip" in self.marker_names else -1
+        i = self.model.tip_index if self.marker_names else -1
         return self.markers[:, i]
 
     def to_csv(self, path) -> Path:

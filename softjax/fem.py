@@ -149,8 +149,10 @@ class FEModel:
         markers: dict[str, tuple] | None = None,
         mass: str = "consistent",
         cavity_gains=None,
+        robot=None,
     ):
         self.mesh = mesh
+        self.robot = robot  # the Robot it was built from (material, gravity, damping), or None
         N = mesh.n_nodes
         fixed_nodes = np.unique(np.asarray([] if fixed_nodes is None else fixed_nodes, dtype=np.int64))
         fixed_mask = np.zeros(3 * N, bool)
@@ -215,6 +217,13 @@ class FEModel:
 
         self._build_jax(X, tets, tri, tet_dofs, tri_dofs)
 
+    @property
+    def tip_index(self) -> int:
+        """Index of the tracked marker ("tip", else the last one) in :attr:`marker_names`."""
+        from .robot import tip_marker
+
+        return self.marker_names.index(tip_marker(self.marker_names))
+
     # ------------------------------------------------------------------ construction helpers
     @classmethod
     def from_robot(cls, robot, mesh: MeshTet | None = None) -> "FEModel":
@@ -240,8 +249,8 @@ class FEModel:
             markers={m.name: m.position for m in robot.markers},
             mass=robot.mass,
             cavity_gains=[a.pressure_gain for a in robot.actuators],
+            robot=robot,
         )
-        model.robot = robot
         return model
 
     def _build_jax(self, X, tets, tri, tet_dofs, tri_dofs):

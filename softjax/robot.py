@@ -11,7 +11,7 @@ import numpy as np
 
 from .errors import RobotConfigError
 
-__all__ = ["Actuator", "Marker", "Robot", "load_robot"]
+__all__ = ["Actuator", "Marker", "Robot", "load_robot", "tip_marker"]
 
 _UNITS = {"m": 1.0, "mm": 1e-3}
 
@@ -59,6 +59,18 @@ class Robot:
         return _UNITS[self.mesh_units]
 
     @property
+    def material(self):
+        """The robot's :class:`~softjax.fem.Material` (E in Pa, nu, rho in kg/m^3)."""
+        from .fem import Material
+
+        return Material(self.young_modulus, self.poisson_ratio, self.density)
+
+    @property
+    def tip_marker(self) -> str:
+        """The marker the tasks track: the one named "tip", else the last one."""
+        return tip_marker(self.marker_names)
+
+    @property
     def actuator_names(self) -> list[str]:
         return [a.name for a in self.actuators]
 
@@ -89,6 +101,14 @@ class Robot:
 
     def replace(self, **changes) -> "Robot":
         return dataclasses.replace(self, **changes)
+
+
+def tip_marker(names) -> str:
+    """The tracked marker among ``names``: "tip" if present, else the last one."""
+    names = list(names)
+    if not names:
+        raise RobotConfigError("the robot has no markers (a [[marker]] table, e.g. one named 'tip', is needed)")
+    return "tip" if "tip" in names else names[-1]
 
 
 def _get(table: dict, key: str, where: str, kind, default=dataclasses.MISSING):

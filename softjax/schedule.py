@@ -11,20 +11,40 @@ from __future__ import annotations
 import csv
 import dataclasses
 import warnings
+import re
 from pathlib import Path
 
 import numpy as np
 
 from .errors import SoftjaxError
 
-__all__ = ["ScheduleError", "PressureSchedule", "PRESSURE_UNITS", "format_pressure", "pressure_unit_warning",
-           "pressure_limit_messages"]
+__all__ = ["ScheduleError", "PressureSchedule", "PRESSURE_UNITS", "format_pressure", "parse_pressure",
+           "pressure_unit_warning", "pressure_limit_messages"]
 
 PRESSURE_UNITS = {"Pa": 1.0, "kPa": 1e3, "mbar": 100.0, "bar": 1e5}
 
 
 class ScheduleError(SoftjaxError, ValueError):
     """A pressure schedule is malformed (NaN, negative, unknown actuator, bad time column)."""
+
+
+def parse_pressure(text, *, what: str = "pressure") -> float:
+    """The one pressure parser: 30000 or '30000' (Pa), or with a unit: '30kPa', '300 mbar', '0.3bar', '30000Pa' -> Pa.
+    Units are case-insensitive; ``what`` names the value in the error message."""
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        return float(text)
+    m = re.fullmatch(r"\s*([-+0-9.eE]+)\s*([A-Za-z]*)\s*", str(text))
+    units = {k.lower(): v for k, v in PRESSURE_UNITS.items()}
+    if not m:
+        raise ScheduleError(f"{what}: cannot parse {text!r} (a number in Pa, or with a unit: 30kPa, 300mbar, 0.3bar)")
+    unit = m.group(2).lower() or "pa"
+    if unit not in units:
+        raise ScheduleError(f"{what}: unknown unit {m.group(2)!r} in {text!r} (use Pa, kPa, mbar or bar)")
+    try:
+        value = float(m.group(1))
+    except ValueError:
+        raise ScheduleError(f"{what}: cannot parse {text!r} (a number in Pa, or with a unit: 30kPa)") from None
+    return value * units[unit]
 
 
 def format_pressure(pa: float) -> str:

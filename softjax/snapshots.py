@@ -112,7 +112,7 @@ import numpy as np  # noqa: E402
 
 from .cholmod_ctypes import NoGilSolver, NoGilSparse  # noqa: E402
 from .errors import SoftjaxError  # noqa: E402
-from .schedule import PRESSURE_UNITS, PressureSchedule  # noqa: E402
+from .schedule import PressureSchedule, parse_pressure  # noqa: E402
 
 __all__ = [
     "QUANTITIES", "UNITS", "schedule_set", "parse_pressure_value", "generate_snapshots", "load_snapshots",
@@ -134,18 +134,8 @@ _IDENTITY = ("format", "format_version", "robot", "n", "m", "actuator_names", "d
 
 # ---------------------------------------------------------------------------------------------------- schedules
 def parse_pressure_value(text) -> float:
-    """'30000' (Pa) or with a unit: '30kPa', '300mbar', '0.3bar', '30000Pa' -> Pa."""
-    if isinstance(text, (int, float)):
-        return float(text)
-    m = re.fullmatch(r"\s*([-+0-9.eE]+)\s*([A-Za-z]*)\s*", str(text))
-    units = {k.lower(): v for k, v in PRESSURE_UNITS.items()}
-    if not m or (m.group(2) and m.group(2).lower() not in units):
-        raise SoftjaxError(f"cannot parse pressure {text!r} (a number in Pa, or with a unit: 30kPa, 300mbar, 0.3bar)")
-    try:
-        value = float(m.group(1))
-    except ValueError:
-        raise SoftjaxError(f"cannot parse pressure {text!r}") from None
-    return value * units[m.group(2).lower() or "pa"]
+    """'30000' (Pa) or with a unit: '30kPa', '300mbar', '0.3bar', '30000Pa' -> Pa (:func:`softjax.schedule.parse_pressure`)."""
+    return parse_pressure(text)
 
 
 def _step_schedule(mask, amplitude, dt, names, source):
