@@ -95,7 +95,9 @@ class Trajectory:
 
     @property
     def tip(self) -> np.ndarray:
-        i = self.model.tip_index if self.marker_names else -1
+        from .robot import tip_marker
+
+        i = self.marker_names.index(tip_marker(self.marker_names)) if self.marker_names else -1
         return self.markers[:, i]
 
     def to_csv(self, path) -> Path:
