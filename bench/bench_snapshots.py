@@ -8,7 +8,7 @@ Each configuration runs in its own subprocess (``XLA_FLAGS=--xla_force_host_plat
 flush of the first batch (which includes compilation) to the end. ``fast`` is the default snapshot path (fixed
 linearization, the batched Rayleigh step: one mass product + one multi-RHS GIL-free CHOLMOD solve per step),
 ``generic`` the same with ``vmap`` of the generic step (two block SpMVs D v, K d per step;
-``SOFTJAX_SNAPSHOT_STEP=generic``), ``plain`` is ``LinearRollout.states`` as it is (the linearization recomputed in
+``generate_snapshots(step="generic")``), ``plain`` is ``LinearRollout.states`` as it is (the linearization recomputed in
 every call, scikit-sparse solves). The load average before each run is printed:
 another busy process on a 2-core machine caps any multi-device speed-up. ``--ceiling`` also runs two independent
 one-device processes of the default path at once (aggregate throughput over their common steady window: what
@@ -33,10 +33,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def worker(args):
     sys.path.insert(0, str(ROOT))
-    import softjax.snapshots as sn  # first: sizes the XLA:CPU worker pool for the forced devices
     import jax
 
     import softjax as sj
+    import softjax.snapshots as sn
+
+    sj.configure()  # before JAX starts: the forced devices of XLA_FLAGS with a worker pool they cannot deadlock in
 
     stamps, wall = [], []
 
@@ -46,8 +48,8 @@ def worker(args):
                 stamps.append(time.perf_counter())
                 wall.append(time.time())
 
-    sn.log.addHandler(H())
-    sn.log.setLevel(logging.INFO)
+    logging.getLogger("softjax.snapshots").addHandler(H())
+    logging.getLogger("softjax.snapshots").setLevel(logging.INFO)
     robot = sj.load_robot(ROOT / "meshes" / "arm_coarse.toml")
     model = sj.FEModel.from_robot(robot)
     scheds = sn.schedule_set(args.schedules, robot.actuator_names, amplitude=30e3, dt=args.dt, seed=0)
@@ -60,7 +62,8 @@ def worker(args):
             t0 = time.perf_counter()
             sn.generate_snapshots(model, scheds, duration=args.duration, dt=args.dt, out=Path(tmp) / f"s{rep}.h5",
                                   quantities=args.quantity, stride=args.stride, batch_size=args.batch,
-                                  progress=False, fast=args.mode != "plain")
+                                  progress=False, fast=args.mode != "plain",
+                                  step="generic" if args.mode == "generic" else "rayleigh")
             total = time.perf_counter() - t0
             n_steady = len(scheds) - args.batch
             dt_steady = stamps[-1] - stamps[0]
@@ -69,7 +72,7 @@ def worker(args):
                 snapshots_per_s=n_steady * (steps // args.stride) / dt_steady,
                 schedule_steps_per_s=n_steady * steps / dt_steady, flush_times=list(wall)))
     best = max(results, key=lambda r: r["schedule_steps_per_s"])
-    best.update(devices=len(jax.local_devices()), nogil=sn.NoGilSolver.available(), mode=args.mode,
+    best.update(devices=len(jax.local_devices()), nogil=sj.linalg.NoGilSolver.available(), mode=args.mode,
                 pool=os.environ.get("PJRT_NPROC", ""))
     print("RESULT " + json.dumps(best), flush=True)
 
@@ -81,7 +84,6 @@ def _worker_command(devices, args, mode, repeat=None):
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
     env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={devices}"])
     env.pop("PJRT_NPROC", None)
-    env["SOFTJAX_SNAPSHOT_STEP"] = "generic" if mode == "generic" else "rayleigh"
     cmd = [sys.executable, __file__, "--_worker", "--schedules", str(args.schedules), "--batch", str(args.batch),
            "--duration", str(args.duration), "--dt", str(args.dt), "--stride", str(args.stride),
            "--quantity", args.quantity, "--mode", mode, "--repeat", str(args.repeat if repeat is None else repeat)]

@@ -1,13 +1,7 @@
 """Time integration of the full-order model: nonlinear (eq. 1) and linearized (eq. 9).
 
-Both use the same one-step family on the second-order form M a + D v + f(d) = H^T z:
-
-    d1 = d0 + h v0 + h^2 (b0 a0 + b1 a1),    v1 = v0 + h (g0 a0 + g1 a1)
-
-* ``trapezoidal`` (Newmark average acceleration, b0 = b1 = 1/4, g0 = g1 = 1/2): second order, no numerical
-  damping (|amplification| = 1 for every undamped linear mode) — the default, so identified damping is physical.
-* ``backward-euler`` (b0 = g0 = 0, b1 = g1 = 1; SOFA's EulerImplicitSolver): first order, numerical damping
-  |amplification| = 1 / sqrt(1 + (omega h)^2) per step for an undamped mode.
+Both step the second-order form M a + D v + f(d) = H^T z with the one-step family of
+:mod:`softjax.integrators` (``trapezoidal`` by default, ``backward-euler``).
 
 Damping is Rayleigh, D = alpha M + beta K0 with K0 = K(q0) at the reference equilibrium (the choice of the paper's
 linearization, eq. 5, and of the contract). The nonlinear solver is a modified Newton method on a1 with the
@@ -38,42 +32,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import ConvergenceError, ElementInversionError, SoftjaxError
+from .equilibrium import solve_equilibrium
 from .fem import FEModel, Material
-from .linalg import SparseSolver
-from .linearize import Linearization, marker_matrix
+from . import integrators
+from .integrators import INTEGRATORS, integrator_amplification, n_steps
+from .linalg import as_solver, factorize
+from .linearize import Linearization
+from .robot import tip_marker
 from .schedule import PressureSchedule
 
 __all__ = ["INTEGRATORS", "Trajectory", "LinearSimulator", "NonlinearSimulator", "integrator_amplification"]
-
-#: (b0, b1, g0, g1) of the one-step family above
-INTEGRATORS = {
-    "trapezoidal": (0.25, 0.25, 0.5, 0.5),
-    "backward-euler": (0.0, 1.0, 0.0, 1.0),
-}
-
-
-def _coeffs(name):
-    if name not in INTEGRATORS:
-        raise SoftjaxError(f"unknown integrator {name!r}; choose {' or '.join(INTEGRATORS)}")
-    return INTEGRATORS[name]
-
-
-def integrator_amplification(name: str, omega_h: float, zeta: float = 0.0) -> complex:
-    """Exact one-step amplification (eigenvalue of largest modulus) of ``name`` on x'' + 2 zeta w x' + w^2 x = 0."""
-    b0, b1, g0, g1 = _coeffs(name)
-    w = omega_h  # with h = 1
-    c = 2 * zeta * w
-    # state (d, v, a) -> (d1, v1, a1); a1 from a1 + c v1 + w^2 d1 = 0
-    S = 1 + c * g1 + w**2 * b1
-    T = np.zeros((3, 3))
-    # a1 = -(c (v0 + g0 a0) + w^2 (d0 + v0 + b0 a0)) / S
-    a_row = -np.array([w**2, c + w**2, c * g0 + w**2 * b0]) / S
-    T[2] = a_row
-    T[0] = np.array([1.0, 1.0, b0]) + b1 * a_row
-    T[1] = np.array([0.0, 1.0, g0]) + g1 * a_row
-    ev = np.linalg.eigvals(T)
-    return complex(ev[np.argmax(np.abs(ev))])
-
 
 @dataclasses.dataclass
 class Trajectory:
@@ -95,8 +63,6 @@ class Trajectory:
 
     @property
     def tip(self) -> np.ndarray:
-        from .robot import tip_marker
-
         i = self.marker_names.index(tip_marker(self.marker_names)) if self.marker_names else -1
         return self.markers[:, i]
 
@@ -128,17 +94,6 @@ def _progress(total, enabled, desc):
         return None
 
 
-def _steps(duration, dt):
-    if not (dt > 0 and np.isfinite(dt)):
-        raise SoftjaxError(f"time step must be > 0 s, got {dt}")
-    if not (duration > 0 and np.isfinite(duration)):
-        raise SoftjaxError(f"duration must be > 0 s, got {duration}")
-    n = int(round(duration / dt))
-    if abs(n * dt - duration) > 1e-9 * max(1.0, duration):
-        raise SoftjaxError(f"duration {duration} s is not a multiple of dt = {dt} s")
-    return n
-
-
 def _check_schedule(schedule, names):
     if not isinstance(schedule, PressureSchedule):
         raise SoftjaxError("schedule must be a softjax.PressureSchedule")
@@ -156,19 +111,21 @@ class LinearSimulator:
 
     def __init__(self, lin: Linearization, dt: float, integrator: str = "trapezoidal", solver: str = "auto"):
         self.lin, self.dt, self.integrator = lin, float(dt), integrator
-        b0, b1, g0, g1 = self.coeffs = _coeffs(integrator)
-        h = self.dt
+        self.scheme = integrators.integrator(integrator)
+        self.coeffs = self.scheme.coeffs
+        cd, ck = self.scheme.iteration_weights(self.dt)
         self.M, self.K, self.D = lin.M.tocsr(), lin.K.tocsr(), lin.D.tocsr()
         self.Ht = lin.H.T.tocsr()
-        self._solver = SparseSolver(solver)
-        S = (self.M + (g1 * h) * self.D + (b1 * h * h) * self.K).tocsc()
+        self._solver = as_solver(solver)
+        S = (self.M + cd * self.D + ck * self.K).tocsc()
         self.S = self._solver.factorize(S)
-        self._Mf = SparseSolver(solver).factorize(self.M.tocsc()) if (b0 or g0) else None
+        self._Mf = as_solver(solver).factorize(self.M.tocsc()) if self.scheme.needs_initial_acceleration else None
         # the mass with its structural zeros dropped (M is stored on K's 3x3-block pattern, 2/3 of it zero): the
         # Rayleigh step's one SpMV is M a, a third of K's memory traffic (K a follows from S a = rhs)
         self._Mc = self.M.copy()
         self._Mc.eliminate_zeros()
         self._Kf = None
+        self._rayleigh = None  # whether D = alpha M + beta K (checked on first use)
         self.Phi = lin.C[:, lin.n:].tocsr()
         if lin.markers_q0 is None:
             raise SoftjaxError("the linearization has no marker positions (markers_q0)")
@@ -176,7 +133,7 @@ class LinearSimulator:
 
     def _is_rayleigh(self) -> bool:
         """Whether D = alpha M + beta K holds (checked on a random vector), enabling the one-SpMV step."""
-        if getattr(self, "_rayleigh", None) is None:
+        if self._rayleigh is None:
             x = np.random.default_rng(0).standard_normal(self.lin.n)
             Dx = self.D @ x
             err = np.linalg.norm(Dx - self.lin.alpha * (self.M @ x) - self.lin.beta * (self.K @ x))
@@ -186,8 +143,6 @@ class LinearSimulator:
     def equilibrium(self, z) -> np.ndarray:
         """Static linear response d = K^-1 H^T (z - z0)."""
         if self._Kf is None:  # factorized once, kept for later runs
-            from .linalg import factorize
-
             self._Kf = factorize(self.K.tocsc())
         return self._Kf.solve(self.Ht @ (np.asarray(z) - self.lin.z0))
 
@@ -202,9 +157,9 @@ class LinearSimulator:
         t_start = time.perf_counter()
         lin = self.lin
         _check_schedule(schedule, lin.actuator_names)
-        nsteps = _steps(duration, self.dt)
+        nsteps = n_steps(duration, self.dt)
         h = self.dt
-        b0, b1, g0, g1 = self.coeffs
+        scheme = self.scheme
         times = np.arange(nsteps + 1) * h
         U = schedule.sample(times) - lin.z0[None, :]
         n = lin.n
@@ -226,12 +181,10 @@ class LinearSimulator:
         bar = _progress(nsteps, progress, "linear")
         rayleigh = self._is_rayleigh()
         al, be = lin.alpha, lin.beta
-        cd, ck = g1 * h, b1 * h * h
         for k in range(1, nsteps + 1):
             if feedback is not None:
                 U[k] = np.asarray(feedback(times[k - 1], Y[k - 1].reshape(-1, 3)), dtype=np.float64) - lin.z0
-            vs = v + (g0 * h) * a
-            ds = d + h * v + (b0 * h * h) * a
+            ds, vs = scheme.predict(h, d, v, a)
             if not rayleigh:
                 a = self.S.solve(self.Ht @ U[k] - self.D @ vs - self.K @ ds)
             else:
@@ -239,19 +192,12 @@ class LinearSimulator:
                 # costs one SpMV (M a, on the mass's own nonzeros) and one solve; K a follows from
                 # S a = (1 + cd a) M a + (cd b + ck) K a = rhs. Re-synchronised every 64 steps.
                 if (k - 1) % 64 == 0:
-                    Mv, Kv, Kd, Ma, Ka = self._Mc @ v, self.K @ v, self.K @ d, self._Mc @ a, self.K @ a
-                Mvs = Mv + (g0 * h) * Ma
-                Kvs = Kv + (g0 * h) * Ka
-                Kds = Kd + h * Kv + (b0 * h * h) * Ka
-                rhs = self.Ht @ U[k] - al * Mvs - be * Kvs - Kds
+                    prods = self._Mc @ v, self.K @ v, self.K @ d, self._Mc @ a, self.K @ a
+                pred = scheme.carried_predict(h, prods)
+                rhs = scheme.carried_rhs(self.Ht @ U[k], al, be, pred)
                 a = self.S.solve(rhs)
-                Ma = self._Mc @ a
-                Ka = (rhs - (1.0 + cd * al) * Ma) / (cd * be + ck)
-                Mv = Mvs + (g1 * h) * Ma
-                Kv = Kvs + (g1 * h) * Ka
-                Kd = Kds + (b1 * h * h) * Ka
-            v = vs + (g1 * h) * a
-            d = ds + (b1 * h * h) * a
+                prods = scheme.carried_correct(h, al, be, rhs, pred, self._Mc @ a)
+            d, v = scheme.correct(h, ds, vs, a)
             Y[k] = self.y0 + self.Phi @ d
             if stride and k % stride == 0:
                 keep.append((times[k], d.copy(), v.copy()))
@@ -278,35 +224,32 @@ class NonlinearSimulator:
                  alpha: float | None = None, beta: float | None = None, gravity=None, reference_u=None,
                  reference_z=None, rtol: float = 1e-5, utol: float | None = None, max_iter: int = 25,
                  solver: str = "auto"):
-        robot = getattr(model, "robot", None)
+        robot = model.robot
         if material is None:
             if robot is None:
                 raise SoftjaxError("material not given and the model has no robot description")
-            material = Material(robot.young_modulus, robot.poisson_ratio, robot.density)
+            material = robot.material
         self.model, self.material, self.dt, self.integrator = model, material, float(dt), integrator
         self.alpha = float(robot.rayleigh_alpha if alpha is None else alpha)
         self.beta = float(robot.rayleigh_beta if beta is None else beta)
         g = robot.gravity if (gravity is None and robot is not None) else (gravity if gravity is not None else (0, 0, 0))
         self.g = jnp.asarray(g, dtype=jnp.float64)
-        self.coeffs = _coeffs(integrator)
+        self.scheme = integrators.integrator(integrator)
+        self.coeffs = self.scheme.coeffs
         if utol is None:  # 1e-6 of the model's size (bounding-box diagonal): 3.5e-7 m on the arm
             pts = np.asarray(model.mesh.points)
             utol = 1e-6 * float(np.linalg.norm(pts.max(0) - pts.min(0)))
         self.rtol, self.utol, self.max_iter = rtol, float(utol), max_iter
-        self._solver = SparseSolver(solver)
+        self._solver = as_solver(solver)
         zr = np.zeros(model.m) if reference_z is None else np.asarray(reference_z, dtype=np.float64)
         if reference_u is None:
-            from .equilibrium import solve_equilibrium
-
             reference_u = solve_equilibrium(model, material, zr, np.asarray(self.g)).u
         self.reference_u = np.asarray(reference_u)
         self.M = model.mass_matrix(material.density)
         self.K0 = model.stiffness(self.reference_u, material, zr)
         self.D = (self.alpha * self.M + self.beta * self.K0).tocsr()
-        self._Mf = SparseSolver(solver).factorize(self.M.tocsc())
-        b0, b1, g0, g1 = self.coeffs
-        h = self.dt
-        self._c_d, self._c_k = g1 * h, b1 * h * h
+        self._Mf = as_solver(solver).factorize(self.M.tocsc())
+        self._c_d, self._c_k = self.scheme.iteration_weights(self.dt)
         self._Mg = (self.M + self._c_d * self.D).tocsr()  # M a1 + D v1 = Mg a1 + D vs: one SpMV per iteration
         self.S = self._solver.factorize((self.M + self._c_d * self.D + self._c_k * self.K0).tocsc())
         self.residual_log = None  # set to a list to record (step, iteration, ||R||)
@@ -333,36 +276,32 @@ class NonlinearSimulator:
         S = self._Mg.tocsc() + self._c_k * K
         self.S = self._solver.factorize(S)
 
-    def _matrices(self, h, coeffs, K):
-        """(Mg, S) for step size h and the integrator ``coeffs``: Mg = M + g1 h D, S = Mg + b1 h^2 K."""
-        b0, b1, g0, g1 = coeffs
-        Mg = (self.M + (g1 * h) * self.D).tocsr()
-        return Mg, self._solver.factorize((Mg + (b1 * h * h) * K).tocsc())
+    def _matrices(self, h, scheme, K):
+        """(Mg, S) for step size h and the integrator ``scheme``: Mg = M + g1 h D, S = Mg + b1 h^2 K."""
+        cd, ck = scheme.iteration_weights(h)
+        Mg = (self.M + cd * self.D).tocsr()
+        return Mg, self._solver.factorize((Mg + ck * K).tocsc())
 
-    def _step(self, u, v, a, z1, h, since_refac, *, allow_refresh=True, mats=None, coeffs=None):
+    def _step(self, u, v, a, z1, h, since_refac, *, allow_refresh=True, mats=None, scheme=None):
         """One modified-Newton step of size h. Returns (ok, iterations, refreshed, (u1, v1, a1), cause, refacs)."""
         model = self.model
-        b0, b1, g0, g1 = self.coeffs if coeffs is None else coeffs
+        scheme = self.scheme if scheme is None else scheme
+        ck = scheme.iteration_weights(h)[1]
         Mg, S = (self._Mg, self.S) if mats is None else mats
-        vs = v + (g0 * h) * a
-        us = u + h * v + (b0 * h * h) * a
-        # displacement predictor u1 = u0 + h v0 (a1 = -b0/b1 a0): safe after sudden pressure changes, and it
-        # follows the step-to-step sign flip of stiff modes' accelerations under the trapezoidal rule
-        a1 = -(b0 / b1) * a
+        us, vs = scheme.predict(h, u, v, a)
+        a1 = scheme.first_guess(a)  # the displacement predictor u1 = u0 + h v0
         converged, last, refreshed, refacs = False, np.inf, False, 0
         da = None
         Dvs = self.D @ vs
         rn, scale, it = np.inf, 1.0, 0
         for it in range(1, self.max_iter + 1):
-            v1 = vs + (g1 * h) * a1
-            u1 = us + (b1 * h * h) * a1
+            u1, v1 = scheme.correct(h, us, vs, a1)
             r_static, ok = self._residual_ok(u1, z1)
             cut = 0
             while da is not None and cut < 8 and not ok:
                 da = 0.5 * da  # the full correction inverted an element: take half of it
                 a1 = a1 - da
-                v1 = vs + (g1 * h) * a1
-                u1 = us + (b1 * h * h) * a1
+                u1, v1 = scheme.correct(h, us, vs, a1)
                 r_static, ok = self._residual_ok(u1, z1)
                 cut += 1
             R = Mg @ a1 + Dvs + r_static
@@ -385,16 +324,15 @@ class NonlinearSimulator:
             last = rn
             da = -S.solve(R)
             a1 = a1 + da
-            if (b1 * h * h) * float(np.max(np.abs(da))) <= self.utol and rn <= 1e3 * self.rtol * scale:
+            if ck * float(np.max(np.abs(da))) <= self.utol and rn <= 1e3 * self.rtol * scale:
                 # the displacement correction is below utol: accept the corrected state without another
                 # residual evaluation (the residual it came from was already within 1e3 rtol)
-                v1 = vs + (g1 * h) * a1
-                u1 = us + (b1 * h * h) * a1
+                u1, v1 = scheme.correct(h, us, vs, a1)
                 converged = True
                 break
         cause = ""
         if not converged:
-            jmin = float(np.min(np.asarray(model.element_jacobians(jnp.asarray(us + (b1 * h * h) * a1)))))
+            jmin = float(np.min(np.asarray(model.element_jacobians(jnp.asarray(us + ck * a1)))))
             cause = "element inversion (J <= 0)" if not (jmin > 0) else (
                 "non-finite residual" if not np.isfinite(rn) else f"residual {rn / scale:.2e} after {it} iterations")
         return converged, it, refreshed, (u1, v1, a1), cause, refacs
@@ -407,14 +345,14 @@ class NonlinearSimulator:
         past a step the trapezoidal rule could not take (one O(h^2) local error)."""
         hs = h / n_sub
         its, refacs = 0, 0
-        be = INTEGRATORS["backward-euler"]
+        be = integrators.integrator("backward-euler")
         for _ in range(n_sub):
             K = self.model.pattern.symmetric_csc(self.model.tangent_values(jnp.asarray(u), self.material,
                                                                            jnp.asarray(z1)))
             mats = self._matrices(hs, be, K)
             refacs += 1
             ok, it, _, (u, v, a), cause, _ = self._step(u, v, a, z1, hs, 0, allow_refresh=False, mats=mats,
-                                                        coeffs=be)
+                                                        scheme=be)
             its += it
             if not ok:
                 return False, its, refacs, (u, v, a), cause + f" (in {n_sub} substeps)"
@@ -425,14 +363,11 @@ class NonlinearSimulator:
         """Integrate over ``duration`` s. ``initial``: "equilibrium" (static equilibrium under gravity and z(0)),
         "rest" (undeformed, released under gravity), or give ``u0``/``v0`` (free displacements / velocities).
         ``feedback(t, markers) -> z``: closed loop, as in :meth:`LinearSimulator.run`."""
-        from .equilibrium import solve_equilibrium
-
         t_start = time.perf_counter()
         model = self.model
         _check_schedule(schedule, model.cavity_names)
-        nsteps = _steps(duration, self.dt)
+        nsteps = n_steps(duration, self.dt)
         h = self.dt
-        b0, b1, g0, g1 = self.coeffs
         times = np.arange(nsteps + 1) * h
         Z = schedule.sample(times)
         if u0 is None:

@@ -15,31 +15,29 @@ import time
 
 import numpy as np
 
+from .dynamics import LinearSimulator, NonlinearSimulator
+from .equilibrium import solve_equilibrium
 from .errors import SoftjaxError
+from .robot import tip_marker
+from .schedule import PressureSchedule
 
 __all__ = ["inverse_statics", "tracking_metrics", "curled_target", "curled_pressures", "curl_direction",
-           "ExperimentResult", "run_experiment", "plot_experiment",
+           "static_gain", "ExperimentResult", "run_experiment", "plot_experiment",
            "TASKS", "PLANTS"]
 
 TASKS = ("to-rest", "to-curled", "circle")
 PLANTS = ("linear", "nonlinear")
 
 
-def _tip_index(names):
-    return names.index("tip") if "tip" in names else len(names) - 1
+def _tip_index(lin) -> int:
+    """Row block of the tracked marker (:func:`softjax.robot.tip_marker`) in the linearization's markers."""
+    return list(lin.marker_names).index(tip_marker(lin.marker_names))
 
 
-def _static_gain(lin):
-    """Marker displacement per pressure (p x m, m/Pa) of the linearization: C_d K^-1 H^T (cached on ``lin``)."""
-    from .linalg import factorize
-
-    G = getattr(lin, "_static_gain_cache", None)
-    if G is None:
-        Kf = factorize(lin.K.tocsc())
-        X = Kf.solve(lin.H.T.toarray())
-        G = np.asarray(lin.C[:, lin.n:] @ X)
-        lin._static_gain_cache = G
-    return G
+def static_gain(lin) -> np.ndarray:
+    """Marker displacement per pressure (p x m, m/Pa) of the linearization: C_d K^-1 H^T
+    (:meth:`Linearization.static_gain <softjax.linearize.Linearization.static_gain>`, cached on ``lin``)."""
+    return lin.static_gain()
 
 
 def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_max=None, marker: str = "tip",
@@ -61,7 +59,7 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
     if i is None:
         raise SoftjaxError(f"inverse statics: no marker {marker!r} (markers: {', '.join(lin.marker_names)})")
     ax = list(axes)
-    Jall = _static_gain(lin)
+    Jall = static_gain(lin)
     J = Jall[3 * i:3 * i + 3]
     p0 = np.asarray(lin.markers_q0).reshape(-1, 3)[i]
     z0 = np.asarray(lin.z0, dtype=np.float64)
@@ -79,8 +77,6 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
     p = p0 + J @ (z - z0)
     info = {"iterations": 0, "linear_error_m": float(np.linalg.norm((p - target)[ax]))}
     if model is not None:
-        from .equilibrium import solve_equilibrium
-
         u = None
         for it in range(1, iters + 1):
             eq = solve_equilibrium(model, material, z, gravity, u0=u)
@@ -100,8 +96,8 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
 
 def _lateral_push(lin, z_max):
     """Tip lateral (x, y) displacement per cavity at its max pressure on the linear static gain: (2, m) m."""
-    i = _tip_index(list(lin.marker_names))
-    J = _static_gain(lin)[3 * i:3 * i + 3]
+    i = _tip_index(lin)
+    J = static_gain(lin)[3 * i:3 * i + 3]
     return J[:2] * z_max[None, :], J
 
 
@@ -143,8 +139,8 @@ def curled_pressures(lin, *, z_max=None, fraction: float = 1.0, azimuth_deg: flo
 
 def curled_target(lin, *, z_max=None, fraction: float = 1.0, azimuth_deg: float = 45.0):
     """Tip position of :func:`curled_pressures` on the linear static gain (m, model frame)."""
-    i = _tip_index(list(lin.marker_names))
-    J = _static_gain(lin)[3 * i:3 * i + 3]
+    i = _tip_index(lin)
+    J = static_gain(lin)[3 * i:3 * i + 3]
     z = curled_pressures(lin, z_max=z_max, fraction=fraction, azimuth_deg=azimuth_deg)
     tip0 = np.asarray(lin.markers_q0).reshape(-1, 3)[i]
     return tip0 + J @ (z - np.asarray(lin.z0, dtype=np.float64))
@@ -223,8 +219,6 @@ class ExperimentResult:
 
 
 def _plant(lin, plant, dt, model=None, material=None):
-    from .dynamics import LinearSimulator, NonlinearSimulator
-
     if plant == "linear":
         return LinearSimulator(lin, dt)
     if plant == "nonlinear":
@@ -259,8 +253,6 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
     of simulated again (e.g. to compare two controllers). ``valve_time_constant`` (s): the cavity pressures follow
     the commanded ones (open-loop schedule or controller output) through a first-order lag, the proportional
     valves' and tubing's response; 0 = ideal valves. The controller's observer is not told (unmodelled)."""
-    from .schedule import PressureSchedule
-
     if task not in TASKS:
         raise SoftjaxError(f"unknown task {task!r} ({', '.join(TASKS)})")
     t_start = time.perf_counter()
@@ -268,7 +260,7 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
     h = ctrl.h
     dt = h if dt is None else float(dt)
     names = list(lin.actuator_names)
-    tip_i = _tip_index(list(lin.marker_names))
+    tip_i = _tip_index(lin)
     rom = ctrl.rom
     if rom is None:
         raise SoftjaxError("controller file has no ROM (needed for the reference state)")
@@ -280,8 +272,6 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         if plant == "linear":
             d = sim.equilibrium(z)
             return (np.asarray(lin.markers_q0) + lin.C[:, lin.n:] @ d).reshape(-1, 3), {"d0": d}
-        from .equilibrium import solve_equilibrium
-
         eq = solve_equilibrium(model, sim.material, z, np.asarray(sim.g), u0=sim.reference_u)
         return np.asarray(model.marker_positions(eq.u)), {"u0": eq.u}
 
@@ -339,7 +329,7 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         sched = PressureSchedule.from_dict(tg, {n: Z[:, i] for i, n in enumerate(names)}, names,
                                            interpolation="linear")
         U = Z - z0[None, :]
-        G = _static_gain(lin)
+        G = static_gain(lin)
         Y = np.asarray(lin.markers_q0)[None, :] + U @ G.T  # quasi-static marker positions (linear model)
         Xs = np.array([ctrl.steady_state(u, y) for u, y in zip(U, Y)])
         k = rom.k

@@ -172,7 +172,7 @@ class FEModel:
         tets = mesh.tets
         Dm = np.transpose(X[tets[:, 1:]] - X[tets[:, :1]], (0, 2, 1))
         self.rest_volumes = np.linalg.det(Dm) / 6.0
-        self._dm_inv = np.linalg.inv(Dm)
+        self.dm_inv = np.linalg.inv(Dm)
         tet_dofs = (3 * tets[:, :, None] + np.arange(3)[None, None, :]).reshape(-1, 12)
         tet_free = dof_map[tet_dofs]
 
@@ -259,7 +259,7 @@ class FEModel:
         free = jnp.asarray(self.free_dofs)
         tet_dofs_j = jnp.asarray(tet_dofs)
         tri_dofs_j = jnp.asarray(tri_dofs)
-        dm_inv = jnp.asarray(self._dm_inv)
+        dm_inv = jnp.asarray(self.dm_inv)
         vol = jnp.asarray(self.rest_volumes)
         owner = jnp.asarray(self._tri_owner)
         gains = jnp.asarray(self.cavity_gains)

@@ -18,7 +18,7 @@ def element_stress(model: FEModel, u, material: Material):
     """
     x = model.deformed_points(u)[model.mesh.tets]
     ds = np.transpose(x[:, 1:] - x[:, :1], (0, 2, 1))
-    F = ds @ model._dm_inv
+    F = ds @ model.dm_inv
     J = np.linalg.det(F)
     mu, lam = lame(float(material.young_modulus), float(material.poisson_ratio))
     b = F @ np.transpose(F, (0, 2, 1))

@@ -14,13 +14,14 @@ from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Float, Int
 import scipy.io
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .errors import SoftjaxError
 from .fem import FEModel, Material
-from .linalg import SparseSolver
+from .linalg import SparseSolver, as_solver
 
 __all__ = ["Linearization", "linearize", "load_linearization", "save_linearization", "marker_matrix"]
 
@@ -31,29 +32,39 @@ _SPARSE_KEYS = ("M", "K", "D", "H", "C")
 class Linearization:
     """Linear model around (q0, z0); matrices restricted to free DOFs (scipy sparse)."""
 
-    M: sp.csr_matrix
-    K: sp.csr_matrix
-    D: sp.csr_matrix
-    H: sp.csr_matrix
-    C: sp.csr_matrix
-    free_dofs: np.ndarray
-    q0: np.ndarray  # (N, 3) equilibrium positions
-    rest: np.ndarray  # (N, 3) rest positions
-    z0: np.ndarray
+    M: sp.csr_matrix  # (n, n) mass
+    K: sp.csr_matrix  # (n, n) tangent stiffness at q0
+    D: sp.csr_matrix  # (n, n) Rayleigh damping alpha M + beta K
+    H: sp.csr_matrix  # (m, n) actuation dV/dq
+    C: sp.csr_matrix  # (p, 2n) marker output of (v, d)
+    free_dofs: Int[np.ndarray, "n"]
+    q0: Float[np.ndarray, "N 3"]  # equilibrium positions
+    rest: Float[np.ndarray, "N 3"]  # rest positions
+    z0: Float[np.ndarray, "m"]
     alpha: float
     beta: float
     actuator_names: list
     marker_names: list
-    markers_q0: np.ndarray | None = None  # (p,) marker positions at q0 in m, marker-major
+    markers_q0: Float[np.ndarray, "p"] | None = None  # marker positions at q0 in m, marker-major
+    # cache of static_gain(); not an __init__ argument, so dataclasses.replace (new K, H or C) starts without it
+    _static_gain: np.ndarray | None = dataclasses.field(default=None, init=False, repr=False, compare=False)
 
     @property
     def n(self) -> int:
         return self.M.shape[0]
 
+    def static_gain(self) -> np.ndarray:
+        """Marker displacement per pressure (p x m, m/Pa): C_d K^-1 H^T (one K factorization, then cached)."""
+        if self._static_gain is None:
+            Kf = SparseSolver("auto").factorize(self.K.tocsc())
+            X = Kf.solve(self.H.T.toarray())
+            self._static_gain = np.asarray(self.C[:, self.n:] @ X)
+        return self._static_gain
+
     def operators(self, solver: str = "auto"):
         """(A, B) as scipy LinearOperators (M factorized once; never forms M^-1)."""
         n, m = self.n, self.H.shape[0]
-        Mf = SparseSolver(solver).factorize(self.M)
+        Mf = as_solver(solver).factorize(self.M)
         K, D, Ht = self.K, self.D, self.H.T.tocsr()
 
         def a_mv(x):
@@ -119,11 +130,11 @@ def linearize(
     beta: float | None = None,
 ) -> Linearization:
     """Linearization at the equilibrium ``u0`` (free displacements) under pressures ``z0`` (eq. 9)."""
-    robot = getattr(model, "robot", None)
+    robot = model.robot
     if material is None:
         if robot is None:
             raise SoftjaxError("material not given and the model has no robot description")
-        material = Material(robot.young_modulus, robot.poisson_ratio, robot.density)
+        material = robot.material
     alpha = robot.rayleigh_alpha if alpha is None and robot is not None else (alpha or 0.0)
     beta = robot.rayleigh_beta if beta is None and robot is not None else (beta or 0.0)
     z0 = np.zeros(model.m) if z0 is None else np.asarray(z0, dtype=np.float64)

@@ -7,7 +7,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .errors import SoftjaxError
-from .linalg import SparseSolver
+from .linalg import as_solver
 
 __all__ = ["lowest_modes", "modal_damping_ratios"]
 
@@ -27,7 +27,7 @@ def lowest_modes(K: sp.spmatrix, M: sp.spmatrix, k: int = 6, *, sigma: float = 0
         w, v = w[:k], v[:, :k]
     else:
         A = (K - sigma * M).tocsc()
-        f = SparseSolver(solver).factorize(A)
+        f = as_solver(solver).factorize(A)
         w, v = spla.eigsh(K, k=k, M=M, sigma=sigma, which="LM", OPinv=f.as_operator(), tol=1e-10)
         order = np.argsort(w)
         w, v = w[order], v[:, order]

@@ -24,6 +24,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 from .errors import SoftjaxError
+from .linalg import HAVE_CHOLMOD
+from .snapshots import SnapshotFile
 
 __all__ = ["POD", "pod", "pod_from_file", "streaming_svd"]
 
@@ -145,8 +147,6 @@ class _MassWeight:
     def __init__(self, M: sp.spmatrix):
         M = sp.csc_matrix(M)
         self.n = M.shape[0]
-        from .linalg import HAVE_CHOLMOD
-
         if HAVE_CHOLMOD:
             from sksparse.cholmod import cholesky
 
@@ -198,8 +198,6 @@ def pod(snapshots, *, max_rank: int = 200, block: int = 256, inner_product: str 
 def pod_from_file(path, quantity: str = "acceleration", *, max_rank: int = 200, block: int = 512,
                   inner_product: str = "euclidean", M=None, allow_incomplete: bool = False) -> POD:
     """Stream a snapshot file of :func:`softjax.generate_snapshots` through :func:`pod`, ``block`` columns at a time."""
-    from .snapshots import SnapshotFile
-
     path = Path(path)
     with SnapshotFile(path) as f:
         if not f.complete and not allow_incomplete:

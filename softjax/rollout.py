@@ -21,30 +21,22 @@ O((T/c + c) n), one extra forward solve per step).
 
 from __future__ import annotations
 
-import itertools
-import threading
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import _coeffs
+from .integrators import integrator as _integrator
 from .equilibrium import equilibrium_function
+from ._typing import MarkerTrajectory, PressureSamples
 from .errors import SoftjaxError
 from .fem import FEModel, Material
-from .linalg import SparseSolver
+from .linalg import FactorRegistry, as_solver, sparse_solve_functions
+from .linearize import marker_matrix
+from .modes import lowest_modes
 
 __all__ = ["RolloutParams", "LinearRollout", "NonlinearRollout", "ReducedRollout", "FactorRegistry"]
-
-
-def _settled(out, *inputs):
-    """``out``, waited for when the inputs are concrete (an eager call). The equilibrium and nonlinear-step
-    callbacks evaluate JAX functions on the host; eager ops dispatched by the main thread while such a
-    computation is in flight can deadlock against them (seen: an eager rollout hung in 2 of 3 runs)."""
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(inputs)):
-        return out
-    return jax.block_until_ready(out)
 
 
 class RolloutParams(NamedTuple):
@@ -56,117 +48,10 @@ class RolloutParams(NamedTuple):
     alpha: float
     beta: float
 
-
-class FactorRegistry:
-    """Host-side factorizations addressed by integer tokens.
-
-    Keeps the ``capacity`` most recently used factorizations; the matrix values of up to 8x as many tokens
-    are kept so that an evicted factorization (e.g. the forward pass's, needed again by the backward pass
-    after many other solves) is recomputed instead of failing.
-    """
-
-    def __init__(self, pattern, solver="auto", capacity=16):
-        self.pattern, self.capacity = pattern, capacity
-        self._solver = SparseSolver(solver)
-        self._factors: dict[int, object] = {}
-        self._data: dict[int, tuple] = {}
-        self._counter = itertools.count(1)
-        self._lock = threading.Lock()
-        self.factorizations = 0
-
-    def _touch(self, store, tok):
-        store[tok] = store.pop(tok)
-
-    def _factor(self, tok):
-        f = self._factors.get(tok)
-        if f is None:
-            entry = self._data.get(tok)
-            if entry is None:
-                raise SoftjaxError(f"factorization token {tok} is unknown or expired")
-            f = self._solver.factorize(self.pattern.symmetric_csc(entry[1]))
-            self.factorizations += 1
-            self._factors[tok] = f
-            while len(self._factors) > self.capacity:
-                self._factors.pop(next(iter(self._factors)))
-        else:
-            self._touch(self._factors, tok)
-        return f
-
-    def factorize(self, data: np.ndarray) -> np.int32:
-        data = np.array(data, dtype=np.float64, copy=True)
-        key = (hash(data[:: max(1, data.size // 4096)].tobytes()), float(data.sum()))
-        with self._lock:
-            for tok, (k, ref) in self._data.items():
-                if k == key and np.array_equal(ref, data):
-                    self._touch(self._data, tok)
-                    self._factor(tok)
-                    return np.int32(tok)
-            tok = next(self._counter)
-            self._data[tok] = (key, data)
-            while len(self._data) > 8 * self.capacity:
-                old = next(iter(self._data))
-                self._data.pop(old)
-                self._factors.pop(old, None)
-            self._factor(tok)
-        return np.int32(tok)
-
-    def factor(self, tok):
-        """The factorization behind a token (recomputed if it was evicted)."""
-        with self._lock:
-            return self._factor(int(tok))
-
-    def solve(self, tok, b):
-        return self.factor(tok).solve(b)
-
-
-def _make_solver(registry: FactorRegistry, n: int, rows, cols):
-    """(factorize(data) -> token, solve(data, token, b) -> S^-1 b) as JAX functions with custom VJP."""
-
-    def host_factorize(data):
-        data = np.asarray(data)
-        if data.ndim == 1:
-            return registry.factorize(data)
-        return np.array([registry.factorize(d) for d in data.reshape(-1, data.shape[-1])],
-                        dtype=np.int32).reshape(data.shape[:-1])
-
-    def host_solve(tok, b):
-        tok, b = np.asarray(tok), np.asarray(b, dtype=np.float64)
-        if b.ndim == 1:
-            return registry.solve(tok, b)
-        flat_t, flat_b = tok.reshape(-1), b.reshape(-1, n)
-        out = np.empty_like(flat_b)
-        for t in np.unique(flat_t):  # one multi-RHS solve per distinct matrix
-            sel = np.where(flat_t == t)[0]
-            out[sel] = registry.solve(t, flat_b[sel].T).T
-        return out.reshape(b.shape)
-
-    @jax.custom_vjp
-    def factorize(data):  # an integer handle: no derivative (the gradient flows through ``solve``)
-        return jax.pure_callback(host_factorize, jax.ShapeDtypeStruct((), jnp.int32), data,
-                                 vmap_method="broadcast_all")
-
-    factorize.defvjp(lambda data: (factorize(data), data), lambda data, _: (jnp.zeros_like(data),))
-
-    def _solve_cb(tok, b):
-        return jax.pure_callback(host_solve, jax.ShapeDtypeStruct(b.shape[-1:], jnp.float64), tok, b,
-                                 vmap_method="broadcast_all")
-
-    @jax.custom_vjp
-    def solve(data, tok, b):
-        return _solve_cb(tok, b)
-
-    def fwd(data, tok, b):
-        x = _solve_cb(tok, b)
-        return x, (tok, x)
-
-    def bwd(res, xbar):
-        tok, x = res
-        bbar = _solve_cb(tok, xbar)
-        dbar = -bbar[rows] * x[cols]
-        return dbar, None, bbar
-
-    solve.defvjp(fwd, bwd)
-    return factorize, solve
+    @property
+    def material(self) -> Material:
+        """(E, nu, rho) as a :class:`~softjax.fem.Material`."""
+        return Material(self.young_modulus, self.poisson_ratio, self.density)
 
 
 def _symmetric_spmv(rows, cols, n: int):
@@ -192,7 +77,7 @@ def _symmetric_spmv(rows, cols, n: int):
     return spmv
 
 
-def _linear_adjoint_core(solve, spmv, rows, cols, coeffs, h):
+def _linear_adjoint_core(solve, spmv, rows, cols, scheme, h):
     """Markers of the linear Newmark-family rollout with a hand-written adjoint (reverse sweep).
 
     ``core(K, Mhat, rho, H, alpha, beta, S, tok, U1, d0, v0, a0, Phi) -> Y (T, p)`` with M = rho Mhat (the mass is
@@ -203,17 +88,16 @@ def _linear_adjoint_core(solve, spmv, rows, cols, coeffs, h):
     symmetric), two SpMVs and one rank-1 update on the pattern (K_bar; S's and D's dependence on K, M, alpha,
     beta folded in), so a gradient costs about two forward runs instead of three with chunk recomputation.
     """
-    b0, b1, g0, g1 = coeffs
-    cd, ck = g1 * h, b1 * h * h
+    b0, g0 = scheme.b0, scheme.g0
+    cd, ck = scheme.iteration_weights(h)
 
     def forward(K, Mh, rho, H, alpha, beta, S, tok, U1, d0, v0, a0, Phi):
         def step(c, uk):
             d, v, a = c
-            vs = v + (g0 * h) * a
-            ds = d + h * v + (b0 * h * h) * a
+            ds, vs = scheme.predict(h, d, v, a)
             a1 = solve(S, tok, H.T @ uk - (alpha * rho) * spmv(Mh, vs) - spmv(K, ds + beta * vs))
-            d1 = ds + ck * a1
-            return (d1, vs + cd * a1, a1), (Phi @ d1, a1)
+            d1, v1 = scheme.correct(h, ds, vs, a1)
+            return (d1, v1, a1), (Phi @ d1, a1)
 
         (dT, vT, _), (Y, A) = jax.lax.scan(step, (d0, v0, a0), U1)
         return Y, (dT, vT, A)
@@ -233,10 +117,8 @@ def _linear_adjoint_core(solve, spmv, rows, cols, coeffs, h):
         def back(c, xs):
             d1, v1, db, vb, ab, Kb, rhob, Hb, alb, beb = c
             a, a1, u1, yb = xs
-            v = v1 - h * (g0 * a + g1 * a1)  # state k from state k+1 (exact inverse of the explicit update)
-            d = d1 - h * v - h * h * (b0 * a + b1 * a1)
-            vs = v + (g0 * h) * a
-            ds = d + h * v + (b0 * h * h) * a
+            d, v = scheme.retreat(h, d1, v1, a, a1)  # state k from state k+1 (exact inverse of the update)
+            ds, vs = scheme.predict(h, d, v, a)
             db = db + Phi.T @ yb
             bb = solve(S, tok, ab + cd * vb + ck * db)  # rhs adjoint (S symmetric)
             Mhbb, Kbb = spmv(Mh, bb), spmv(K, bb)
@@ -295,8 +177,9 @@ class LinearRollout:
                  checkpoint: int = 50, solver: str = "auto", equilibrium_rtol: float = 1e-11,
                  adjoint: str = "stored"):
         self.model, self.dt, self.integrator = model, float(dt), integrator
-        self.coeffs = _coeffs(integrator)
-        robot = getattr(model, "robot", None)
+        self.scheme = _integrator(integrator)
+        self.coeffs = self.scheme.coeffs
+        robot = model.robot
         g = gravity if gravity is not None else (robot.gravity if robot is not None else (0.0, 0.0, 0.0))
         self.g = jnp.asarray(g, dtype=jnp.float64)
         self.z0 = jnp.zeros(model.m) if z0 is None else jnp.asarray(z0, dtype=jnp.float64)
@@ -305,24 +188,19 @@ class LinearRollout:
         pat = model.pattern
         self._rows = jnp.asarray(np.repeat(np.arange(pat.n), np.diff(pat.indptr)))
         self._cols = jnp.asarray(pat.indices)
-        self._factorize, self._solve = _make_solver(self.registry, model.n, self._rows, self._cols)
+        self.factorize, self.solve = sparse_solve_functions(self.registry, model.n, self._rows, self._cols)
         self.spmv_sym = _symmetric_spmv(self._rows, self._cols, model.n)
         if adjoint not in ("stored", "checkpointed"):
             raise SoftjaxError(f"unknown adjoint {adjoint!r} (stored, checkpointed)")
         self.adjoint = adjoint
-        self._core = _linear_adjoint_core(self._solve, self.spmv_sym, self._rows, self._cols, self.coeffs, self.dt)
-        from .linearize import marker_matrix
-
-        self._Phi = marker_matrix(model).toarray()
-        self._u0 = equilibrium_function(model, rtol=equilibrium_rtol)
-        # always run as compiled computations, also when called eagerly: the equilibrium callback evaluates JAX
-        # functions on the host, and interleaving that with eager op-by-op dispatch from the main thread can
-        # deadlock (seen: an eager rollout hung in ~1 of 3 runs)
-        self._linearization_jit = jax.jit(self._linearization)
-        self._run_jit = jax.jit(self._run, static_argnums=(2, 3))
+        self._core = _linear_adjoint_core(self.solve, self.spmv_sym, self._rows, self._cols, self.scheme, self.dt)
+        self.marker_matrix = marker_matrix(model).toarray()  # (3 markers, n): marker displacements
+        self.equilibrium = equilibrium_function(model, rtol=equilibrium_rtol, solver=self.registry.solver,
+                                                registry=self.registry)
+        self._run_jit = jax.jit(self.run, static_argnums=(2, 3))
 
     def default_params(self) -> RolloutParams:
-        r = getattr(self.model, "robot", None)
+        r = self.model.robot
         if r is None:
             raise SoftjaxError("model has no robot description: pass RolloutParams explicitly")
         return RolloutParams(r.young_modulus, r.poisson_ratio, r.density, r.rayleigh_alpha, r.rayleigh_beta)
@@ -334,52 +212,49 @@ class LinearRollout:
     def linearization(self, params: RolloutParams):
         """(u_eq, K_data, M_data, H) at q0(E) — all differentiable."""
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
-        return _settled(self._linearization_jit(p), p)
-
-    def _linearization(self, params: RolloutParams):
-        p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
-        mat = Material(p.young_modulus, p.poisson_ratio, p.density)
-        u_eq = self._u0(mat, self.z0, self.g)
+        mat = p.material
+        u_eq = self.equilibrium(mat, self.z0, self.g)
         K = self.model.tangent_values(u_eq, mat, self.z0)
         M = self.model.mass_values(p.density)
         H = self.model.actuation_matrix(u_eq)
         return u_eq, K, M, H
 
-    def __call__(self, params: RolloutParams, Z, *, initial: str = "equilibrium"):
+    def __call__(self, params: RolloutParams, Z: PressureSamples, *, initial: str = "equilibrium") -> MarkerTrajectory:
         """Marker positions (T+1, k, 3) in m for pressures Z (T+1, m) in Pa."""
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
-        return _settled(self._run_jit(p, jnp.asarray(Z), initial, None), p, Z)
+        return self._run_jit(p, jnp.asarray(Z), initial, None)
 
     def states(self, params: RolloutParams, Z, *, stride: int = 1, initial: str = "equilibrium"):
         """Snapshots of the state every ``stride`` steps (eq. 13): dict with "acceleration", "velocity",
         "displacement" (d = q - q0), each (T // stride, n), at t = stride*dt, 2*stride*dt, ..."""
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
-        return _settled(self._run_jit(p, jnp.asarray(Z), initial, int(stride)), p, Z)
+        return self._run_jit(p, jnp.asarray(Z), initial, int(stride))
 
-    def _run(self, params, Z, initial, stride, lin=None):
-        """The rollout; ``lin`` = (u_eq, K, M, H) when the linearization is already known (snapshot jobs fix it
-        once per job), else it is computed from ``params`` (differentiably)."""
+    def run(self, params, Z, initial: str = "equilibrium", stride: int | None = None, lin=None):
+        """The rollout as a traceable function (``__call__`` and :meth:`states` are its jitted forms); ``lin`` =
+        (u_eq, K, M, H) when the linearization is already known (snapshot jobs fix it once per job), else it is
+        computed from ``params`` (differentiably)."""
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
         Z = jnp.asarray(Z, dtype=jnp.float64)
         if Z.ndim != 2 or Z.shape[1] != self.model.m:
             raise SoftjaxError(f"Z must have shape (steps + 1, {self.model.m}), got {Z.shape}")
-        b0, b1, g0, g1 = self.coeffs
-        h = self.dt
+        scheme, h = self.scheme, self.dt
+        cd, ck = scheme.iteration_weights(h)
         u_eq, K, M, H = self.linearization(p) if lin is None else lin
         D = p.alpha * M + p.beta * K
-        S = M + (g1 * h) * D + (b1 * h * h) * K
-        tokS = self._factorize(S)
+        S = M + cd * D + ck * K
+        tokS = self.factorize(S)
         U = Z - self.z0[None, :]
         n = self.model.n
         if initial == "equilibrium":
-            d0 = self._solve(K, self._factorize(K), H.T @ U[0])
+            d0 = self.solve(K, self.factorize(K), H.T @ U[0])
         elif initial == "reference":
             d0 = jnp.zeros(n)
         else:
             raise SoftjaxError(f"unknown initial state {initial!r} (equilibrium, reference)")
         v0 = jnp.zeros(n)
-        if b0 or g0:
-            a0 = self._solve(M, self._factorize(M), H.T @ U[0] - self.spmv(K, d0))
+        if scheme.needs_initial_acceleration:
+            a0 = self.solve(M, self.factorize(M), H.T @ U[0] - self.spmv(K, d0))
         else:
             a0 = jnp.zeros(n)
         model = self.model
@@ -389,12 +264,10 @@ class LinearRollout:
 
         def step(carry, uk):
             d, v, a = carry
-            vs = v + (g0 * h) * a
-            ds = d + h * v + (b0 * h * h) * a
+            ds, vs = scheme.predict(h, d, v, a)
             rhs = H.T @ uk - self.spmv_sym(D, vs) - self.spmv_sym(K, ds)
-            a1 = self._solve(S, tokS, rhs)
-            v1 = vs + (g1 * h) * a1
-            d1 = ds + (b1 * h * h) * a1
+            a1 = self.solve(S, tokS, rhs)
+            d1, v1 = scheme.correct(h, ds, vs, a1)
             return (d1, v1, a1), markers(d1)
 
         T = U.shape[0] - 1
@@ -411,7 +284,7 @@ class LinearRollout:
             return snaps
         if self.adjoint == "stored":
             Mh = jax.lax.stop_gradient(self.model.mass_values(jnp.asarray(1.0)))  # M = rho Mh
-            Y = self._core(K, Mh, p.density, H, p.alpha, p.beta, S, tokS, U[1:], d0, v0, a0, jnp.asarray(self._Phi))
+            Y = self._core(K, Mh, p.density, H, p.alpha, p.beta, S, tokS, U[1:], d0, v0, a0, jnp.asarray(self.marker_matrix))
             y0 = markers(jnp.zeros(n))
             return jnp.concatenate([markers(d0)[None], y0[None] + Y.reshape(T, *y0.shape)], axis=0)
         return _checkpointed_scan(step, (d0, v0, a0), U[1:], self.checkpoint, markers(d0))
@@ -439,62 +312,67 @@ class NonlinearRollout:
     def default_params(self) -> RolloutParams:
         return self.lin.default_params()
 
-    def __call__(self, params: RolloutParams, Z):
+    def __call__(self, params: RolloutParams, Z: PressureSamples) -> MarkerTrajectory:
         """Marker positions (T+1, k, 3) in m for pressures Z (T+1, m) in Pa."""
         lin, model = self.lin, self.model
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
         Z = jnp.asarray(Z, dtype=jnp.float64)
-        b0, b1, g0, g1 = self.coeffs
-        h = self.dt
-        c_d, c_k = g1 * h, b1 * h * h
-        mat = Material(p.young_modulus, p.poisson_ratio, p.density)
+        scheme, h = lin.scheme, self.dt
+        c_d, c_k = scheme.iteration_weights(h)
+        mat = p.material
         u_ref, K0, M, _ = lin.linearization(p)
         D = p.alpha * M + p.beta * K0
         S = M + c_d * D + c_k * K0
-        tok = lin._factorize(S)
+        tok = lin.factorize(S)
         g = lin.g
         n = model.n
         spmv = lin.spmv
-        registry = lin.registry
         rtol, max_iter = self.rtol, self.max_iter
-        pattern = model.pattern
 
         def R_fn(a1, u0, v0, a0, Mv, Dv, mat_, z1):
-            v1 = v0 + h * (g0 * a0 + g1 * a1)
-            u1 = u0 + h * v0 + h * h * (b0 * a0 + b1 * a1)
+            u1, v1 = scheme.advance(h, u0, v0, a0, a1)
             return spmv(Mv, a1) + spmv(Dv, v1) + model.residual(u1, mat_, z1, g)
 
-        def host_step(tok_, Mv, Dv, E, nu, rho, u0, v0, a0, z1):
-            import scipy.sparse as _sp
+        def newton_step(u0, v0, a0, Mv, Dv, mat_, z1, S_, tok_):
+            """a1 with R(a1) = 0 by modified Newton (the iteration matrix S factorized once), in JAX; the host
+            only solves with S."""
+            us, vs = scheme.predict(h, u0, v0, a0)
+            fgv = model.gravity_force(mat_, g)
+            fg = jnp.linalg.norm(fgv)
+            fg = jnp.where(fg > 0, fg, 1.0)
 
-            Mm = _sp.csr_matrix((np.asarray(Mv), pattern.indices, pattern.indptr), shape=(n, n))
-            Dm = _sp.csr_matrix((np.asarray(Dv), pattern.indices, pattern.indptr), shape=(n, n))
-            mt = Material(float(E), float(nu), float(rho))
-            zj, gj = jnp.asarray(z1), g
-            us = np.asarray(u0) + h * np.asarray(v0) + b0 * h * h * np.asarray(a0)
-            vs = np.asarray(v0) + g0 * h * np.asarray(a0)
-            a1 = -(b0 / b1) * np.asarray(a0)
-            fgv = np.asarray(model.gravity_force(mt, gj))
-            fg = float(np.linalg.norm(fgv)) or 1.0
-            last = np.inf
-            for _ in range(max_iter):
-                u1 = us + c_k * a1
-                v1 = vs + c_d * a1
-                r = np.asarray(model.residual(jnp.asarray(u1), mt, zj, gj))
-                Ma = Mm @ a1
-                Rv = Ma + Dm @ v1 + r
-                rn = float(np.linalg.norm(Rv))
-                tol = rtol * max(fg, float(np.linalg.norm(Ma)), float(np.linalg.norm(r + fgv)))
-                if rn <= tol or (rn <= 1e3 * tol and rn > 0.5 * last):  # converged, or at the round-off floor
-                    return a1
-                last = rn
-                a1 = a1 - registry.solve(tok_, Rv)
-            raise SoftjaxError(f"nonlinear rollout step did not converge in {max_iter} modified-Newton iterations")
+            def residual(a1):
+                u1, v1 = scheme.correct(h, us, vs, a1)
+                r = model.residual(u1, mat_, z1, g)
+                Ma = spmv(Mv, a1)
+                Rv = Ma + spmv(Dv, v1) + r
+                tol = rtol * jnp.maximum(fg, jnp.maximum(jnp.linalg.norm(Ma), jnp.linalg.norm(r + fgv)))
+                return Rv, jnp.linalg.norm(Rv), tol
+
+            def cond(c):
+                return ~c["done"] & (c["it"] < max_iter)
+
+            def body(c):
+                a1 = c["a1"] - lin.solve(S_, tok_, c["R"])
+                R, rn, tol = residual(a1)
+                # converged, or at the round-off floor
+                done = (rn <= tol) | ((rn <= 1e3 * tol) & (rn > 0.5 * c["rn"]))
+                return {"a1": a1, "R": R, "rn": rn, "it": c["it"] + 1, "done": done}
+
+            a1 = scheme.first_guess(a0)
+            R, rn, tol = residual(a1)
+            c = jax.lax.while_loop(cond, body, {"a1": a1, "R": R, "rn": rn, "it": jnp.int32(0), "done": rn <= tol})
+            return jax.pure_callback(check_step, jax.ShapeDtypeStruct((n,), jnp.float64), c["a1"], c["done"],
+                                     vmap_method="sequential")
+
+        def check_step(a1, done):
+            if not bool(done):
+                raise SoftjaxError(f"nonlinear rollout step did not converge in {max_iter} modified-Newton iterations")
+            return np.asarray(a1)
 
         @jax.custom_vjp
         def step_a(u0, v0, a0, Mv, Dv, mat_, z1, S_, tok_):
-            return jax.pure_callback(host_step, jax.ShapeDtypeStruct((n,), jnp.float64), tok_, Mv, Dv,
-                                     mat_.young_modulus, mat_.poisson_ratio, mat_.density, u0, v0, a0, z1)
+            return newton_step(u0, v0, a0, Mv, Dv, mat_, z1, S_, tok_)
 
         def fwd(u0, v0, a0, Mv, Dv, mat_, z1, S_, tok_):
             a1 = step_a(u0, v0, a0, Mv, Dv, mat_, z1, S_, tok_)
@@ -507,7 +385,7 @@ class NonlinearRollout:
                 return jax.jvp(lambda aa: R_fn(aa, u0, v0, a0, Mv, Dv, mat_, z1), (a1,), (x,))[1]
 
             S_sg = jax.lax.stop_gradient(S_)
-            lam0 = lin._solve(S_sg, tok_, abar)
+            lam0 = lin.solve(S_sg, tok_, abar)
             bn = jnp.linalg.norm(abar) + 1e-300
 
             def cond(c):
@@ -516,7 +394,7 @@ class NonlinearRollout:
 
             def body(c):
                 lam, r, k = c
-                lam = lam + lin._solve(S_sg, tok_, r)
+                lam = lam + lin.solve(S_sg, tok_, r)
                 return lam, abar - J(lam), k + 1
 
             lam, _, _ = jax.lax.while_loop(cond, body, (lam0, abar - J(lam0), 0))
@@ -526,13 +404,12 @@ class NonlinearRollout:
 
         step_a.defvjp(fwd, bwd)
 
-        u_init = _settled(lin._u0(mat, Z[0], g), p, Z)  # equilibrium under the first pressures
+        u_init = lin.equilibrium(mat, Z[0], g)  # equilibrium under the first pressures
 
         def step(carry, z1):
             u0, v0, a0 = carry
             a1 = step_a(u0, v0, a0, M, D, mat, z1, S, tok)
-            v1 = v0 + h * (g0 * a0 + g1 * a1)
-            u1 = u0 + h * v0 + h * h * (b0 * a0 + b1 * a1)
+            u1, v1 = scheme.advance(h, u0, v0, a0, a1)
             return (u1, v1, a1), model.marker_positions(u1)
 
         return _checkpointed_scan(step, (u_init, jnp.zeros(n), jnp.zeros(n)), Z[1:], self.checkpoint,
@@ -558,24 +435,23 @@ class ReducedRollout:
                  n_modes: int = 16, gravity=None, z0=None, solver: str = "auto"):
         self.lin = LinearRollout(model, dt, gravity=gravity, z0=z0, solver=solver)
         self.model, self.dt, self.n_modes, self.solver = model, float(dt), int(n_modes), solver
-        self._Phi = self.lin._Phi  # dense marker matrix (p, n)
+        self.marker_matrix = self.lin.marker_matrix  # dense marker matrix (p, n)
         if basis is None:
             basis = self.basis_at(reference if reference is not None else self.lin.default_params())
         self.set_basis(basis)
+        self._call_jit = jax.jit(self.run, static_argnums=(2,))
 
     def default_params(self) -> RolloutParams:
         return self.lin.default_params()
 
     def basis_at(self, params: RolloutParams) -> np.ndarray:
         """M-orthonormal [lowest ``n_modes`` modes, K^-1 H^T] of the linearization at ``params`` (n, r)."""
-        from .linalg import SparseSolver
-        from .modes import lowest_modes
 
         p = RolloutParams(*(float(v) for v in params))
         u, K, M, H = (np.asarray(a) for a in self.lin.linearization(p))
         Km, Mm = self.model.pattern.matrix(K), self.model.pattern.matrix(M)
         _, modes = lowest_modes(Km, Mm, self.n_modes, solver=self.solver)
-        static = SparseSolver(self.solver).factorize(self.model.pattern.symmetric_csc(K)).solve(
+        static = as_solver(self.solver).factorize(self.model.pattern.symmetric_csc(K)).solve(
             np.ascontiguousarray(H.T))
         W = np.hstack([modes, np.asarray(static).reshape(self.model.n, -1)])
         G = W.T @ (Mm @ W)  # M-orthonormalize by the eigendecomposition of the Gram matrix (drops dependent shapes)
@@ -621,14 +497,14 @@ class ReducedRollout:
         E = jax.scipy.linalg.expm(aug * self.dt, max_squarings=64)  # stiff, beta-damped shapes: norm up to ~1e6
         return u_eq, E[: 2 * r, : 2 * r], E[: 2 * r, 2 * r :], Kr, Hr
 
-    def __call__(self, params: RolloutParams, Z, *, rates: bool = False, basis=None):
-        if not hasattr(self, "_call_jit"):  # compiled also when called eagerly (see LinearRollout)
-            self._call_jit = jax.jit(self._call, static_argnums=(2,))
+    def __call__(self, params: RolloutParams, Z: PressureSamples, *, rates: bool = False, basis=None):
         V = self.V if basis is None else self._check_basis(basis)
         p = RolloutParams(*(jnp.asarray(v, jnp.float64) for v in params))
-        return _settled(self._call_jit(p, jnp.asarray(Z), bool(rates), V), p, Z, V)
+        return self._call_jit(p, jnp.asarray(Z), bool(rates), V)
 
-    def _call(self, params, Z, rates, V):
+    def run(self, params, Z, rates: bool = False, V=None):
+        """The rollout as a traceable function (``__call__`` is its jitted form); ``V`` defaults to the basis."""
+        V = self.V if V is None else V
         Z = jnp.asarray(Z, dtype=jnp.float64)
         if Z.ndim != 2 or Z.shape[1] != self.model.m:
             raise SoftjaxError(f"Z must have shape (steps + 1, {self.model.m}), got {Z.shape}")
@@ -644,7 +520,7 @@ class ReducedRollout:
         _, xs = jax.lax.scan(step, x0, U[:-1])
         xs = jnp.concatenate([x0[None], xs], axis=0)
         k = len(self.model.marker_names)
-        PhiV = jnp.asarray(self._Phi) @ V  # marker displacement per reduced coordinate (p, r)
+        PhiV = jnp.asarray(self.marker_matrix) @ V  # marker displacement per reduced coordinate (p, r)
         Y = self.model.marker_positions(u_eq)[None] + (xs[:, :r] @ PhiV.T).reshape(-1, k, 3)
         if rates:
             return Y, (xs[:, r:] @ PhiV.T).reshape(-1, k, 3)

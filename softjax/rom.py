@@ -27,13 +27,17 @@ import time
 from pathlib import Path
 
 import numpy as np
+from jaxtyping import Float
 import scipy.io
 import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .errors import SoftjaxError
-from .linalg import SparseSolver
+from .integrators import n_steps
+from .dynamics import LinearSimulator
+from .linalg import as_solver, factorize
+from .modes import lowest_modes
 
 __all__ = ["ReducedModel", "DiscreteROM", "reduce_linearization", "load_rom", "reduction_error",
            "output_compliance_basis"]
@@ -120,13 +124,13 @@ class DiscreteROM:
 class ReducedModel:
     """Continuous-time reduced model x_r' = A x_r + B u, y = y0 + C x_r (eq. 12), x_r = (v_r, d_r) in R^r, r = 2k."""
 
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    basis: np.ndarray  # T (n, k)
-    test_basis: np.ndarray  # M T (galerkin) or T (orthogonal): x_r = blockdiag(W, W)^T x
-    y0: np.ndarray
-    z0: np.ndarray
+    A: Float[np.ndarray, "r r"]
+    B: Float[np.ndarray, "r m"]
+    C: Float[np.ndarray, "p r"]
+    basis: Float[np.ndarray, "n k"]  # T
+    test_basis: Float[np.ndarray, "n k"]  # M T (galerkin) or T (orthogonal): x_r = blockdiag(W, W)^T x
+    y0: Float[np.ndarray, "p"]
+    z0: Float[np.ndarray, "m"]
     projection: str
     actuator_names: list
     marker_names: list
@@ -186,9 +190,7 @@ class ReducedModel:
 
     def simulate(self, schedule, duration: float, dt: float, *, method: str = "trapezoidal", initial="reference"):
         """Marker positions (T+1, markers, 3) for a :class:`~softjax.schedule.PressureSchedule`."""
-        from .dynamics import _steps
-
-        nsteps = _steps(duration, dt)
+        nsteps = n_steps(duration, dt)
         times = np.arange(nsteps + 1) * dt
         U = schedule.sample(times) - self.z0[None, :]
         x0 = self.equilibrium(U[0]) if initial == "equilibrium" else np.zeros(self.r)
@@ -237,7 +239,8 @@ class ReducedModel:
         }
 
     # ----------------------------------------------------------------- files
-    def _arrays(self) -> dict:
+    def arrays(self) -> dict:
+        """The arrays :meth:`save` writes (name -> value), e.g. to embed the ROM in a controller file."""
         d = {
             "A": self.A, "B": self.B, "C": self.C, "T": self.basis, "W": self.test_basis, "y0": self.y0,
             "z0": self.z0, "r": self.r, "projection": self.projection, "free_dofs": self.free_dofs,
@@ -256,9 +259,9 @@ class ReducedModel:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         if path.suffix == ".mat":
-            scipy.io.savemat(path, self._arrays(), do_compression=True)
+            scipy.io.savemat(path, self.arrays(), do_compression=True)
         elif path.suffix == ".npz":
-            np.savez(path, **self._arrays())
+            np.savez(path, **self.arrays())
         else:
             raise SoftjaxError(f"{path}: ROM file must end in .npz or .mat")
         return path
@@ -342,7 +345,7 @@ def reduce_linearization(lin, basis, r: int | None = None, *, projection: str = 
         if np.min(np.abs(np.diag(Rq))) < 1e-12 * np.max(np.abs(np.diag(Rq))):
             raise SoftjaxError("basis is rank deficient")
         W = T
-        Mf = SparseSolver(solver).factorize(M.tocsc())
+        Mf = as_solver(solver).factorize(M.tocsc())
         MiDT, MiKT = Mf.solve(D @ T), Mf.solve(K @ T)
         A = np.block([[-T.T @ MiDT, -T.T @ MiKT], [np.eye(k), np.zeros((k, k))]])
         Bv = T.T @ Mf.solve(Ht)
@@ -369,8 +372,6 @@ def output_compliance_basis(lin, *, n_modes: int = 2, markers=("tip",), solver: 
     K^-1 C^T = T a gives C = a^T T^T K, so C T (T^T K T)^-1 T^T f = a^T T^T f = C K^-1 f. The modes add the
     dominant dynamics. On held-out schedules (tests/test_rom.py's) the r = 10 tip error is 0.5 % / 2.8 % of the tip
     excursion on arm_paper (5 lowest modes: 13.7 % / 6.2 %; 5 displacement-POD vectors: 55-58 %)."""
-    from .linalg import factorize
-    from .modes import lowest_modes
 
     names = list(lin.marker_names)
     rows = []
@@ -397,7 +398,6 @@ def reduction_error(lin, roms: dict, schedules: dict, *, duration: float, dt: fl
     time grid. Returns rows with max / RMS error over all markers and steps (m), the tip's max error, the largest
     tip excursion, and errors relative to ``length`` (arm length) and to the excursion.
     """
-    from .dynamics import LinearSimulator
 
     full = LinearSimulator(lin, dt, integrator)
     rows = []

@@ -10,6 +10,8 @@ import scipy.sparse as sp
 
 import softjax as sj
 from softjax import control as C
+import softjax.control.certificate as CC  # white-box: private helpers of the certificate
+import softjax.control.design as CD
 from softjax import experiments as X
 from softjax.cli import main as cli_main
 from softjax.rom import reduce_linearization
@@ -41,10 +43,10 @@ def test_open_loop_rate_matches_modal_formula(small):
     for e in (0.3, 1.0):
         g = C.open_loop_rate(lin, e)
         # Rayleigh damping: the pencil decouples into 2 x 2 blocks per mode; the lowest mode sets the rate here
-        g_modes = C._mode_rate(2 * np.pi * f, e, lin.alpha, lin.beta)
+        g_modes = CC._mode_rate(2 * np.pi * f, e, lin.alpha, lin.beta)
         assert g == pytest.approx(g_modes.min(), rel=1e-8)
     with pytest.raises(C.ControlError, match="not positive definite"):
-        C._block_inverse(dataclasses.replace(lin, D=0 * lin.D), 0.5)  # undamped: (1+e) D - e M < 0
+        CC._block_inverse(dataclasses.replace(lin, D=0 * lin.D), 0.5)  # undamped: (1+e) D - e M < 0
 
 
 def test_reduced_lmi_equals_full_order_lmi(small):
@@ -62,7 +64,7 @@ def test_reduced_lmi_equals_full_order_lmi(small):
     # and the gain satisfies the full-order LMI (to solver tolerance)
     A, B, _ = lin.dense_state_space()
     P, Q0 = C.energy_matrices(lin, e)
-    _, Phi = C._U(lin, rom.test_basis, e)
+    _, Phi = CC._U(lin, rom.test_basis, e)
     N = (Q0 + 2 * g * P).toarray() - P.toarray() @ B @ L1 @ Phi.T - Phi @ L1.T @ B.T @ P.toarray()
     d = 1 / np.sqrt(np.abs(np.diag(N)))
     assert np.linalg.eigvalsh(N * np.outer(d, d)).max() < 1e-5
@@ -132,7 +134,7 @@ def test_observer_error_converges(small):
     lin, rom = small
     h = 0.01
     F, info = C.design_observer(rom, h)
-    Aa, Ba, Ca, _ = C._augmented(rom, h)
+    Aa, Ba, Ca, _ = CD._augmented(rom, h)
     assert info["max_abs_eig"] < info["rho"] + 1e-6
     rng = np.random.default_rng(1)
     xi = np.concatenate([rng.standard_normal(rom.r) * 1e-3, rng.standard_normal(rom.k) * 1e-3])

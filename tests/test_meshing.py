@@ -75,7 +75,7 @@ def test_cavities_closed_and_equal(coarse):
     for n in range(1, 13):
         tris = _cavity_tris(coarse, f"cavity_{n}")
         assert meshing.is_closed_surface(tris), n
-        vols.append(meshing.enclosed_volume(coarse.points, tris))
+        vols.append(meshing.unoriented_enclosed_volume(coarse.points, tris))
     vols = np.array(vols)
     assert np.ptp(vols) / vols.mean() < 1e-9
     # planar faces: the mesh encloses exactly the faceted CAD volume
@@ -125,12 +125,12 @@ def test_faceted_geometry():
     assert (0.0, meshing.ARM.radius) in p["body"]
     assert np.allclose(np.hypot(*np.asarray(p["body"]).T), meshing.ARM.radius)
     # channel keeps the area of the 3 mm circle
-    assert meshing._polygon_area(p["channel"]) == pytest.approx(math.pi * meshing.ARM.channel_radius**2)
+    assert meshing.polygon_area(p["channel"]) == pytest.approx(math.pi * meshing.ARM.channel_radius**2)
     assert meshing.faceted_wall_thickness(**kw) > 0.0019
     for n_sides, chords, ch in [(12, 2, 4), (12, 2, 0), (12, 1, 3)]:
         pp = meshing.faceted_polygons(meshing.ARM, n_sides, chords, ch)
-        assert meshing._polygon_area(pp["channel"]) == pytest.approx(math.pi * 0.0015**2)
-        assert meshing._polygon_area(pp["rib"]) > 0
+        assert meshing.polygon_area(pp["channel"]) == pytest.approx(math.pi * 0.0015**2)
+        assert meshing.polygon_area(pp["rib"]) > 0
 
 
 @same_gmsh

@@ -14,6 +14,7 @@ import pytest
 
 import softjax as sj
 from softjax import snapshots as sn
+from softjax.linalg import NoGilSolver, NoGilSparse
 from softjax.cli import main as cli_main
 from softjax.rollout import LinearRollout
 
@@ -124,27 +125,27 @@ def test_process_share_and_file_names():
 
 
 def test_nogil_cholmod_matches_sparse_solver(arm_model):
-    if not sn.NoGilSolver.available():
+    if not NoGilSolver.available():
         pytest.skip("libcholmod not loadable through ctypes")
     import scipy.sparse as sp
 
     A = arm_model.pattern.symmetric_csc(np.asarray(arm_model.mass_values(1070.0)))
     b = np.random.default_rng(0).standard_normal((arm_model.n, 3))
-    x = sn.NoGilSolver().factorize(A).solve(b)
+    x = NoGilSolver().factorize(A).solve(b)
     np.testing.assert_allclose(A @ x, b, atol=1e-9 * np.abs(b).max())
-    assert sn.NoGilSolver().factorize(A).solve(b[:, 0]).shape == (arm_model.n,)
-    f = sn.NoGilSolver().factorize(sp.csc_matrix(-A))  # not positive definite: falls back to LU
+    assert NoGilSolver().factorize(A).solve(b[:, 0]).shape == (arm_model.n,)
+    f = NoGilSolver().factorize(sp.csc_matrix(-A))  # not positive definite: falls back to LU
     np.testing.assert_allclose(-(A @ f.solve(b)), b, atol=1e-9 * np.abs(b).max())
     # row blocks (k, n) in place through cholmod_solve2, and GIL-free sparse products (cholmod_sdmult)
     rows = np.ascontiguousarray(b.T)
-    xr = sn.NoGilSolver().factorize(A).solve_rows(rows)
+    xr = NoGilSolver().factorize(A).solve_rows(rows)
     assert xr.shape == rows.shape and xr.flags.c_contiguous
     np.testing.assert_allclose(xr, x.T, rtol=0, atol=1e-12 * np.abs(x).max())
-    Ah = sn.NoGilSparse(A)
+    Ah = NoGilSparse(A)
     assert Ah.nnz < A.nnz  # the mass's structural zeros dropped
     np.testing.assert_allclose(Ah.matmul_rows(rows), (A @ b).T, rtol=1e-13, atol=1e-13 * np.abs(A @ b).max())
     with pytest.raises(ValueError, match="right-hand sides"):
-        sn.NoGilSolver().factorize(A).solve_rows(rows[:, :-1])
+        NoGilSolver().factorize(A).solve_rows(rows[:, :-1])
 
 
 # ------------------------------------------------------------------ agreement with LinearRollout.states
@@ -213,19 +214,18 @@ def test_snapshot_step_variants_agree(arm_model, arm_robot, tmp_path, monkeypatc
     sched = sn.schedule_set("random:2", arm_robot.actuator_names, amplitude=30e3, dt=0.01, duration=0.2, seed=1)
     kw = dict(duration=0.2, dt=0.01, quantities="velocity", stride=2, progress=False)
     out, calls = {}, []
-    monkeypatch.setattr(sn.NoGilSparse, "matmul_rows",
-                        lambda self, X, _f=sn.NoGilSparse.matmul_rows: calls.append(1) or _f(self, X))
+    monkeypatch.setattr(NoGilSparse, "matmul_rows",
+                        lambda self, X, _f=NoGilSparse.matmul_rows: calls.append(1) or _f(self, X))
     used = {}
-    for name, rayleigh, host in (("default", True, True), ("xla-mass", True, False), ("generic", False, False)):
-        monkeypatch.setattr(sn, "_RAYLEIGH_STEP", rayleigh)
-        monkeypatch.setattr(sn, "_HOST_MASS", host)
-        sn._ROLLOUTS.clear()
+    for name, step, host in (("default", "rayleigh", True), ("xla-mass", "rayleigh", False),
+                             ("generic", "generic", True)):
+        sn.clear_cache()
         calls.clear()
-        out[name] = sn.load_snapshots(sn.generate_snapshots(arm_model, sched, out=tmp_path / f"{name}.h5", **kw),
-                                      "velocity")
+        out[name] = sn.load_snapshots(sn.generate_snapshots(arm_model, sched, out=tmp_path / f"{name}.h5", step=step,
+                                                            host_mass=host, **kw), "velocity")
         used[name] = len(calls)
-    sn._ROLLOUTS.clear()
-    if sn.NoGilSolver.available():  # the host mass product ran in the default path only
+    sn.clear_cache()
+    if NoGilSolver.available():  # the host mass product ran in the default path only
         assert used["default"] >= 20 and used["xla-mass"] == 0 and used["generic"] == 0, used
     scale = np.abs(out["generic"]).max()
     assert scale > 0

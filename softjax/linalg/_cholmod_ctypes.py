@@ -2,7 +2,7 @@
 
 scikit-sparse's ``solve_A`` holds the GIL for the whole solve, so host callbacks of several JAX devices (one per
 batch shard in :mod:`softjax.snapshots`) would run one after the other. Foreign calls through ``ctypes`` release
-it. :class:`NoGilSolver` is a drop-in for :class:`softjax.linalg.SparseSolver` (LL^T only; matrices that are not
+it. :class:`NoGilSolver` implements the same :class:`~softjax.linalg.Solver` protocol as :class:`~softjax.linalg.SparseSolver` (LL^T only; matrices that are not
 positive definite fall back to it); its factorizations also solve row blocks in place (``solve_rows``:
 ``cholmod_solve2`` with the workspace kept per thread), and :class:`NoGilSparse` multiplies row blocks by a sparse
 matrix (``cholmod_sdmult``). The struct layouts are those of CHOLMOD 3-5 (checked with ``cholmod_version``; any
@@ -20,11 +20,12 @@ import threading
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import FactorizationError
+from ..errors import FactorizationError
+from ._direct import Factorization, SparseSolver, factor_threads
 
 __all__ = ["NoGilSolver", "NoGilSparse"]
 
-log = logging.getLogger("softjax.cholmod_ctypes")
+log = logging.getLogger("softjax.linalg")
 
 
 class _CSparse(ctypes.Structure):
@@ -114,9 +115,7 @@ class _NoGilFactor:
         self._L = lib.cholmod_analyze(ctypes.byref(s), c)
         if not self._L:
             raise FactorizationError("CHOLMOD analysis failed")
-        from .linalg import _factor_threads
-
-        with _factor_threads():
+        with factor_threads():
             lib.cholmod_factorize(ctypes.byref(s), self._L, c)
         self._keep = None
         if _CFactorHead.from_address(self._L).minor < self.n:
@@ -217,8 +216,6 @@ class NoGilSolver:
     method = "cholmod-ctypes"
 
     def __init__(self):
-        from .linalg import SparseSolver
-
         self._fallback = SparseSolver("auto")
 
     @staticmethod
@@ -226,12 +223,8 @@ class NoGilSolver:
         return _cholmod() is not None
 
     def factorize(self, A, *, positive_definite: bool = False):
-        from .linalg import Factorization
-
         try:
             f = _NoGilFactor(A)
         except FactorizationError:
             return self._fallback.factorize(A, positive_definite=positive_definite)
-        fac = Factorization(self.method, f.solve, f.n)
-        fac.solve_rows = f.solve_rows
-        return fac
+        return Factorization(self.method, f.solve, f.n, solve_rows=f.solve_rows)

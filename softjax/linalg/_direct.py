@@ -1,4 +1,4 @@
-"""Sparse direct factorizations: CHOLMOD (scikit-sparse) when available, SuperLU otherwise.
+"""Sparse direct factorizations: CHOLMOD (scikit-sparse) when available, SuperLU otherwise (the Solver protocol).
 
 ``SparseSolver`` keeps CHOLMOD's symbolic analysis for a fixed sparsity pattern and refactors
 numerically (``Factor.cholesky``), so repeated Newton steps pay only the numeric factorization.
@@ -9,14 +9,16 @@ and the solver falls back to LU (SuperLU) and reports ``method == "superlu"``.
 from __future__ import annotations
 
 import warnings
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .errors import FactorizationError
+from ..errors import FactorizationError
 
-__all__ = ["HAVE_CHOLMOD", "Factorization", "SparseSolver", "factorize"]
+__all__ = ["HAVE_CHOLMOD", "Factorization", "NotPositiveDefinite", "Solver", "SparseSolver", "as_solver", "factorize",
+           "factor_threads", "superlu"]
 
 try:  # pragma: no cover - depends on the machine
     from sksparse import cholmod as _cholmod
@@ -27,7 +29,7 @@ except Exception:  # ImportError or a broken shared library
     HAVE_CHOLMOD = False
 
 
-def _factor_threads():
+def factor_threads():
     """Context raising the thread count of the BLAS that CHOLMOD links (the system OpenBLAS) only while
     factorizing: supernodal Cholesky is BLAS-3 and ~2x faster on 2 threads, whereas small BLAS calls
     elsewhere are much slower threaded, so OPENBLAS_NUM_THREADS stays 1 for everything else.
@@ -61,13 +63,15 @@ class NotPositiveDefinite(FactorizationError):
 
 
 class Factorization:
-    """A factorized sparse matrix: ``solve(b)`` for vectors or (n, k) blocks."""
+    """A factorized sparse matrix A (n x n): ``solve(b)`` for vectors (n,) or blocks (n, k), ``solve_rows(B)`` for
+    right-hand sides as the rows of a (k, n) array, ``logdet()`` where the method knows it (CHOLMOD)."""
 
-    def __init__(self, method: str, solve, n: int, logdet=None):
+    def __init__(self, method: str, solve, n: int, logdet=None, solve_rows=None):
         self.method = method
         self._solve = solve
         self.n = n
         self._logdet = logdet
+        self._solve_rows = solve_rows
 
     def solve(self, b):
         b = np.asarray(b, dtype=np.float64)
@@ -76,11 +80,42 @@ class Factorization:
 
     __call__ = solve
 
+    def solve_many(self, B):
+        """Columns of B (n, k) -> A^-1 B (n, k)."""
+        return self.solve(B)
+
+    def solve_rows(self, B):
+        """Rows of B (k, n) -> rows of the solutions (k, n) (in place and GIL-free for the ctypes CHOLMOD)."""
+        B = np.asarray(B, dtype=np.float64)
+        if self._solve_rows is not None:
+            return self._solve_rows(B)
+        return np.ascontiguousarray(self.solve(B.T).T)
+
+    def logdet(self) -> float:
+        """log det A (CHOLMOD factorizations only)."""
+        if self._logdet is None:
+            raise FactorizationError(f"log-determinant not available from a {self.method} factorization")
+        return float(self._logdet())
+
     def as_operator(self) -> spla.LinearOperator:
         return spla.LinearOperator((self.n, self.n), matvec=self.solve, matmat=self.solve, dtype=np.float64)
 
 
-def _superlu(A: sp.spmatrix) -> Factorization:
+@runtime_checkable
+class Solver(Protocol):
+    """What every sparse solver of softjax provides: ``factorize(A, positive_definite=False) -> Factorization``.
+    With ``positive_definite=True`` a failed LL^T raises :class:`NotPositiveDefinite` instead of falling back to
+    LU. Implementations: :class:`SparseSolver` ("auto", "cholmod", "superlu") and
+    :class:`~softjax.linalg.NoGilSolver` (CHOLMOD through ctypes, GIL-free solves); pass one wherever a
+    ``solver=`` argument is taken (a name is resolved by :func:`as_solver`)."""
+
+    method: str
+
+    def factorize(self, A, *, positive_definite: bool = False) -> Factorization: ...
+
+
+def superlu(A: sp.spmatrix) -> Factorization:
+    """LU factorization (SuperLU, COLAMD ordering): for indefinite or unsymmetric matrices."""
     try:
         lu = spla.splu(sp.csc_matrix(A), permc_spec="COLAMD")
     except RuntimeError as exc:
@@ -114,7 +149,7 @@ class SparseSolver:
         A = sp.csc_matrix(A)
         n = A.shape[0]
         if self.method == "superlu":
-            return _superlu(A)
+            return superlu(A)
         key = (A.shape, A.nnz, hash(A.indices[: min(A.nnz, 4096)].tobytes()))
         with warnings.catch_warnings():
             warnings.simplefilter("error", getattr(_cholmod, "CholmodWarning", Warning))
@@ -123,15 +158,29 @@ class SparseSolver:
                     # nested dissection gave the least fill on the arm (5.4M vs 5.6M nnz(L) for AMD)
                     self._symbolic = _cholmod.analyze(A, mode="supernodal", ordering_method="nesdis")
                     self._pattern_key = key
-                with _factor_threads():
+                with factor_threads():
                     f = self._symbolic.cholesky(A)
                 return Factorization("cholmod", f.solve_A, n, logdet=f.logdet)
             except (_cholmod.CholmodNotPositiveDefiniteError, _cholmod.CholmodError, Warning) as exc:
                 if positive_definite:
                     raise NotPositiveDefinite(f"CHOLMOD LL^T failed: {exc}") from None
-        return _superlu(A)
+        return superlu(A)
 
 
-def factorize(A: sp.spmatrix, method: str = "auto") -> Factorization:
+def factorize(A: sp.spmatrix, method: str | Solver = "auto") -> Factorization:
     """One-off factorization (Cholesky if possible, LU fallback)."""
-    return SparseSolver(method).factorize(A)
+    return as_solver(method).factorize(A)
+
+
+def as_solver(solver: str | Solver = "auto") -> Solver:
+    """A :class:`Solver` from a name ("auto", "cholmod", "superlu", "cholmod-nogil") or a solver object
+    (returned as it is: strategies are passed as objects)."""
+    if isinstance(solver, str):
+        if solver == "cholmod-nogil":
+            from ._cholmod_ctypes import NoGilSolver  # here: that module imports this one
+
+            return NoGilSolver()
+        return SparseSolver(solver)
+    if not hasattr(solver, "factorize"):
+        raise TypeError(f"solver must be a name or an object with factorize(A), got {solver!r}")
+    return solver

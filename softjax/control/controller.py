@@ -1,0 +1,143 @@
+"""The runtime controller (paper §III, eqs. 17-18): :class:`Controller` is the discrete observer-based feedback
+that runs at the control period h inside a simulation (``Simulator.run(feedback=ctrl.feedback())``) — observer
+update xi+ = A_a xi + B_a u + F (y - y0 - C_a xi) on the augmented ROM (eq. 17) and the offset-free control law
+u = u_ref - L (x_hat - x_ref) - B_v^+ (w_hat - w_ref) with saturation to [0, z_max] (eq. 18) — plus its file
+format (:meth:`Controller.save`, :func:`load_controller`, the ROM embedded). Its gains come from
+:func:`softjax.control.design.synthesize`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from ..rom import load_rom
+from .errors import ControlError
+
+__all__ = ["Controller", "load_controller"]
+
+
+@dataclasses.dataclass(eq=False)
+class Controller:
+    """Discrete observer-based controller (eqs. 17-18) at period h; pressures z = clip(z0 + u, 0, z_max).
+
+    State: xi_hat = (x_r_hat, w_hat). Per sample (marker positions y, (markers, 3), in m):
+    u = u_ref - L (x_hat - x_ref) - B_v^+ (w_hat - w_ref); z = clip(z0 + u); xi_hat+ = A_a xi_hat + B_a (z - z0)
+    + F (y - y0 - C_a xi_hat). ``reference(t) -> (u_ref, xi_ref)`` with xi_ref = (x_ref, w_ref), usually
+    :meth:`steady_state` of the target (default: hold the linearization point)."""
+
+    L: np.ndarray
+    F: np.ndarray
+    Aa: np.ndarray
+    Ba: np.ndarray
+    Ca: np.ndarray
+    y0: np.ndarray
+    z0: np.ndarray
+    z_max: np.ndarray
+    h: float
+    Bv_pinv: np.ndarray
+    rom: object = None
+    info: dict = dataclasses.field(default_factory=dict)
+    disturbance_compensation: bool = False
+    P_d: np.ndarray | None = None  # reduced part of the certificate's Lyapunov matrix (physical units)
+
+    def __post_init__(self):
+        self.reset()
+
+    @property
+    def r(self) -> int:
+        return self.L.shape[1]
+
+    def __getstate__(self):  # picklable (stage cache): drop the run-time reference callable and logs
+        d = self.__dict__.copy()
+        d.update(reference=None, _z=None, _next=0.0, log_t=[], log_z=[], log_xi=[])
+        return d
+
+    def reset(self, xi0=None, reference=None):
+        self.xi = np.zeros(self.Aa.shape[0]) if xi0 is None else np.array(xi0, dtype=np.float64)
+        self.reference = reference
+        self._next = 0.0
+        self._z = None
+        self.log_t, self.log_z, self.log_xi = [], [], []
+
+    def control(self, t, y):
+        """One sample: returns the pressures z (Pa) and updates the observer."""
+        r = self.r
+        if self.reference is not None:
+            u_ref, xi_ref = self.reference(t)
+        else:
+            u_ref, xi_ref = np.zeros(len(self.z0)), np.zeros(self.Aa.shape[0])
+        u = u_ref - self.L @ (self.xi[:r] - xi_ref[:r])
+        if self.disturbance_compensation:
+            u = u - self.Bv_pinv @ (self.xi[r:] - xi_ref[r:])
+        z = np.clip(self.z0 + u, 0.0, self.z_max)
+        ua = z - self.z0
+        yt = np.asarray(y, dtype=np.float64).reshape(-1) - self.y0
+        self.xi = self.Aa @ self.xi + self.Ba @ ua + self.F @ (yt - self.Ca @ self.xi)
+        self.log_t.append(float(t))
+        self.log_z.append(z)
+        self.log_xi.append(self.xi.copy())
+        return z
+
+    def feedback(self):
+        """Callable for ``Simulator.run(feedback=...)``: samples every h, holds z in between."""
+
+        def fb(t, y):
+            if self._z is None or t >= self._next - 1e-9 * self.h:
+                self._z = self.control(t, y)
+                self._next = t + self.h
+            return self._z
+
+        return fb
+
+    def steady_state(self, u, y):
+        """Observer fixed point xi* for constant input u (= z - z0, Pa) and measured marker positions y (m):
+        (I - A_a + F C_a) xi* = B_a u + F (y - y0). Used as reference: a plant equilibrium (u, y) is then an
+        exact equilibrium of plant + observer + controller (u = u_ref at xi = xi*)."""
+        na = self.Aa.shape[0]
+        yt = np.asarray(y, dtype=np.float64).reshape(-1) - self.y0
+        return np.linalg.solve(np.eye(na) - self.Aa + self.F @ self.Ca, self.Ba @ np.asarray(u) + self.F @ yt)
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = dict(L=self.L, F=self.F, Aa=self.Aa, Ba=self.Ba, Ca=self.Ca, y0=self.y0, z0=self.z0,
+                      z_max=self.z_max, h=self.h, Bv_pinv=self.Bv_pinv,
+                      disturbance_compensation=self.disturbance_compensation)
+        if self.P_d is not None:
+            arrays["P_d"] = self.P_d
+        for k, v in self.info.items():
+            if isinstance(v, (int, float, np.floating, np.integer, bool)):
+                arrays[f"info_{k}"] = v
+        if self.rom is not None:
+            for k, v in self.rom.arrays().items():
+                arrays[f"rom_{k}"] = v
+        np.savez(path, **arrays)
+        return path
+
+
+def load_controller(path) -> Controller:
+    """Read a controller written by :meth:`Controller.save` (``softjax synthesize``)."""
+    path = Path(path)
+    if not path.exists():
+        raise ControlError(f"{path}: controller file not found")
+    with np.load(path, allow_pickle=False) as f:
+        raw = {k: f[k] for k in f.files}
+    missing = [k for k in ("L", "F", "Aa", "Ba", "Ca", "y0", "z0", "z_max", "h") if k not in raw]
+    if missing:
+        raise ControlError(f"{path}: not a softjax controller file (missing {', '.join(missing)})")
+    rom = None
+    if "rom_A" in raw:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as d:
+            p = Path(d) / "rom.npz"
+            np.savez(p, **{k[4:]: v for k, v in raw.items() if k.startswith("rom_")})
+            rom = load_rom(p)
+    info = {k[5:]: v.item() for k, v in raw.items() if k.startswith("info_")}
+    return Controller(L=raw["L"], F=raw["F"], Aa=raw["Aa"], Ba=raw["Ba"], Ca=raw["Ca"], y0=raw["y0"],
+                      z0=raw["z0"], z_max=raw["z_max"], h=float(raw["h"]), Bv_pinv=raw["Bv_pinv"], rom=rom,
+                      info=info, disturbance_compensation=bool(raw.get("disturbance_compensation", False)),
+                      P_d=raw.get("P_d"))
