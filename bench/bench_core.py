@@ -61,10 +61,12 @@ def bench_arm(mesh: str, repeat: int) -> dict:
     jax.block_until_ready(model.gravity_force(mat, g))
     res["jit_compile_s"] = time.perf_counter() - t
 
-    # kernels timed at the (physical) equilibrium under gravity
+    # kernels timed at the (physical) equilibrium under gravity; the first solve compiles the Newton program
+    t = time.perf_counter()
     u = jnp.asarray(sj.solve_equilibrium(model).u)
+    res["first_equilibrium_s"] = time.perf_counter() - t
     xe = model.positions_flat(u)[jnp.asarray((3 * model.mesh.tets[:, :, None] + np.arange(3)).reshape(-1, 12))]
-    dm_inv, vol = jnp.asarray(model._dm_inv), jnp.asarray(model.rest_volumes)
+    dm_inv, vol = jnp.asarray(model.dm_inv), jnp.asarray(model.rest_volumes)
     mu, lam = lame(mat.young_modulus, mat.poisson_ratio)
     hess = jax.jit(lambda x: _tet_hessian(x, dm_inv, vol, mu, lam))
     hess(xe).block_until_ready()

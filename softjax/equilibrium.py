@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import weakref
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +31,8 @@ import scipy.sparse as sp
 from .errors import ConvergenceError, ElementInversionError, SoftjaxError
 from .fem import FEModel, Material
 from .kinematics import cavity_volume_change
-from .linalg import FactorRegistry, NotPositiveDefinite, Solver, as_solver, sparse_solve_functions, superlu
+from .linalg import (FactorRegistry, NoGilSolver, NotPositiveDefinite, Solver, SparseSolver, as_solver,
+                     sparse_solve_functions, superlu)
 
 __all__ = ["EquilibriumResult", "solve_equilibrium", "equilibrium_function"]
 
@@ -69,19 +69,22 @@ _REASONS = {
     5: "no convergence in the Newton iterations allowed",
 }
 _METHODS = ("cholmod", "superlu", "projected")
-_PROGRAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def _solver_key(solver) -> object:
-    return getattr(solver, "method", None) if type(solver).__name__ == "SparseSolver" else id(solver)
+    """Solvers of softjax's own classes with the same method are interchangeable (one compiled program for them);
+    any other solver object gets its own."""
+    if type(solver) in (SparseSolver, NoGilSolver):
+        return type(solver).__name__, solver.method
+    return id(solver)
 
 
 def _newton_program(model: FEModel, solver):
     """The jitted equilibrium solver of ``model`` (one per model and solver): adaptive load stepping around Newton
     with a backtracking line search, all in JAX (``lax.while_loop``); the only host work is the sparse direction
     solve (NumPy/CHOLMOD in ``jax.pure_callback``, never JAX)."""
-    key = _solver_key(solver)
-    progs = _PROGRAMS.setdefault(model, {})
+    key = ("equilibrium", _solver_key(solver))
+    progs = model.programs
     if key in progs:
         return progs[key]
     n, pattern = model.n, model.pattern

@@ -153,6 +153,9 @@ class FEModel:
     ):
         self.mesh = mesh
         self.robot = robot  # the Robot it was built from (material, gravity, damping), or None
+        # compiled programs built on this model by other stages (e.g. the equilibrium solver), keyed by their
+        # builder: they live and die with the model
+        self.programs: dict = {}
         N = mesh.n_nodes
         fixed_nodes = np.unique(np.asarray([] if fixed_nodes is None else fixed_nodes, dtype=np.int64))
         fixed_mask = np.zeros(3 * N, bool)
