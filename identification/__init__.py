@@ -7,7 +7,8 @@ import softjax as _softjax  # noqa: F401  (x64 and CPU settings)
 
 from .recordings import MarkerRecording, RecordingError, read_markers, read_pressures, write_pressures_csv
 from .registration import estimate_frame_and_offset, kabsch, rotation_matrix, rotation_vector
-from .fit import PARAMETERS, FitResult, Recording, fit_parameters
+from .problem import PARAMETERS, Recording
+from .fit import FitResult, fit_parameters
 from .synthetic import synthesize_recording
 from .report import plot_fit, write_identified_toml
 from .design import ExperimentDesign, design_experiment, predicted_uncertainty

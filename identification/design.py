@@ -20,23 +20,24 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax.numpy as jnp
 import numpy as np
+from scipy.linalg import eigh
 
 from softjax.errors import SoftjaxError
+from softjax.rollout import ReducedRollout
 from softjax.schedule import PressureSchedule
 
-from .registration import _interp
+from .problem import PARAMETERS, parse_parameters, rollout_params
+from .registration import interpolate_markers
+from .uncertainty import correlated_pairs, marginals
 
 __all__ = ["predicted_uncertainty", "step_schedule", "multisine_schedule", "chirp_schedule", "design_experiment",
            "ExperimentDesign"]
 
-PARAMETERS = ("alpha", "beta", "young_modulus")
-
 
 def _rollout(model, dt, n_modes):
-    import softjax as sj
-
-    return sj.ReducedRollout(model, dt, n_modes=n_modes)
+    return ReducedRollout(model, dt, n_modes=n_modes)
 
 
 def predicted_uncertainty(model, schedule: PressureSchedule, duration: float, *, fit=PARAMETERS,
@@ -45,14 +46,7 @@ def predicted_uncertainty(model, schedule: PressureSchedule, duration: float, *,
     """Cramér–Rao prediction for a recording of ``schedule`` over ``duration`` s: ``std`` (relative, sigma of log
     theta per fitted parameter), ``correlation`` ("a,b" -> rho), ``not_identifiable`` (pairs with |rho| > 0.95).
     ``parameters``: the nominal values (default: the robot's). All markers visible; nuisance = frame + clock."""
-    import jax.numpy as jnp
-
-    from softjax.rollout import RolloutParams
-
-    fit = [f.strip() for f in (fit.split(",") if isinstance(fit, str) else fit)]
-    bad = [f for f in fit if f not in PARAMETERS]
-    if bad or not fit:
-        raise SoftjaxError(f"cannot predict for {bad or fit}; choose from {', '.join(PARAMETERS)}")
+    fit = parse_parameters(fit, action="predict for")
     if duration <= 0 or noise_m <= 0 or rate <= 0:
         raise SoftjaxError("duration, noise and rate must be > 0")
     robot = model.robot
@@ -68,8 +62,8 @@ def predicted_uncertainty(model, schedule: PressureSchedule, duration: float, *,
     t_mk = np.arange(0.0, duration + 1e-12, 1.0 / rate)
 
     def markers(par):
-        p = RolloutParams(par["young_modulus"], robot.poisson_ratio, robot.density, par["alpha"], par["beta"])
-        return _interp(np.asarray(ro(p, Z)), dt, t_mk)  # (T+1, k, 3) on t = j dt -> marker times
+        # (T+1, k, 3) on t = j dt -> marker times
+        return interpolate_markers(np.asarray(ro(rollout_params(robot, par), Z)), dt, t_mk)
 
     Y0 = markers(nominal)
     cols, h = [], 1e-3
@@ -90,12 +84,10 @@ def predicted_uncertainty(model, schedule: PressureSchedule, duration: float, *,
         cov = np.linalg.inv(F)
     except np.linalg.LinAlgError:
         cov = np.linalg.pinv(F)
-    n = len(fit)
-    sd = np.sqrt(np.clip(np.diag(cov)[:n], 0.0, None))
-    corr = cov[:n, :n] / np.outer(sd, sd)
+    sd, corr = marginals(cov, len(fit))
     pairs = {f"{a},{b}": float(corr[i, j]) for i, a in enumerate(fit) for j, b in enumerate(fit) if j > i}
     return {"std": {k: float(sd[i]) for i, k in enumerate(fit)}, "correlation": pairs,
-            "not_identifiable": [p for p, r in pairs.items() if abs(r) > 0.95], "parameters": nominal,
+            "not_identifiable": correlated_pairs(fit, corr), "parameters": nominal,
             "noise_m": noise_m, "rate_hz": rate, "duration_s": duration,
             "tip_excursion_m": float(np.max(np.linalg.norm(Y0[:, -1] - Y0[0, -1], axis=1)))}
 
@@ -203,8 +195,6 @@ def design_experiment(model, duration: float, *, valve_bandwidth_hz: float = 15.
     # natural frequencies from the rollout's reduced model: its basis holds the lowest modes, so Rayleigh-Ritz on it
     # returns them (no second equilibrium / eigensolve)
     _, Kr, Mr, _ = ro.reduced_matrices(ro.default_params())
-    from scipy.linalg import eigh
-
     f_modes = np.sqrt(np.clip(eigh(np.asarray(Kr), np.asarray(Mr), eigvals_only=True), 0, None))[:6] / (2 * np.pi)
     f1 = float(f_modes[0])
     cands = [("steps", step_schedule(model, duration, amplitude=amp, cavities=cavities))]

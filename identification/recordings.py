@@ -13,6 +13,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+from jaxtyping import Bool, Float
 
 from softjax.errors import SoftjaxError
 from softjax.schedule import PressureSchedule
@@ -31,8 +32,8 @@ class RecordingError(SoftjaxError):
 class MarkerRecording:
     """Marker positions ``positions`` (F, k, 3) in m (NaN = not visible) at ``times`` (F,) s, mocap frame."""
 
-    times: np.ndarray
-    positions: np.ndarray
+    times: Float[np.ndarray, "F"]
+    positions: Float[np.ndarray, "F k 3"]
     names: list
     source: str = ""
     units_in_file: str = "m"
@@ -42,7 +43,7 @@ class MarkerRecording:
         return float(1.0 / np.median(np.diff(self.times))) if len(self.times) > 1 else float("nan")
 
     @property
-    def visible(self) -> np.ndarray:
+    def visible(self) -> Bool[np.ndarray, "F k"]:
         """(F, k) bool: marker seen in the frame."""
         return np.all(np.isfinite(self.positions), axis=2)
 
@@ -63,7 +64,7 @@ class MarkerRecording:
 
     def write_c3d(self, path, units: str = "mm") -> Path:
         """C3D with POINT:UNITS ``units``; invisible points written as NaN (invalid)."""
-        import ezc3d
+        import ezc3d  # only for C3D files (a compiled extension: not loaded for CSV work)
 
         path = Path(path)
         c = ezc3d.c3d()
@@ -114,7 +115,7 @@ def read_markers(path, units: str | None = None) -> MarkerRecording:
     if not path.exists():
         raise RecordingError(f"{path}: marker file not found")
     if path.suffix.lower() == ".c3d":
-        import ezc3d
+        import ezc3d  # only for C3D files (a compiled extension: not loaded for CSV work)
 
         try:
             c = ezc3d.c3d(str(path))

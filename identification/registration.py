@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Float
 
-__all__ = ["kabsch", "rotation_matrix", "rotation_vector", "non_collinear", "estimate_frame_and_offset"]
+__all__ = ["kabsch", "rotation_matrix", "rotation_vector", "non_collinear", "interpolate_markers",
+           "estimate_frame_and_offset"]
 
 
 def kabsch(P, Q, w=None):
     """(R, t) minimising sum_i w_i |R P_i + t - Q_i|^2 over rotations (det R = +1). P, Q: (N, 3); numpy or JAX
     arrays (traceable: the fit calls it inside its loss)."""
-    import jax.numpy as jnp
-
     P, Q = jnp.asarray(P, jnp.float64), jnp.asarray(Q, jnp.float64)
     w = jnp.ones(P.shape[0]) if w is None else jnp.asarray(w, jnp.float64)
     w = w / jnp.sum(w)
@@ -34,8 +35,6 @@ def _kabsch_np(P, Q):
 
 def rotation_matrix(w):
     """Rodrigues: rotation by |w| rad about w/|w| (numpy or jax arrays)."""
-    import jax.numpy as jnp
-
     th2 = jnp.dot(w, w)
     small = th2 < 1e-12
     th2s = jnp.where(small, 1.0, th2)  # keep the unused branch finite (its gradient would be NaN at w = 0)
@@ -48,8 +47,6 @@ def rotation_matrix(w):
 
 def rotation_vector(R):
     """Inverse of :func:`rotation_matrix` (angle < pi); numpy or JAX arrays (traceable)."""
-    import jax.numpy as jnp
-
     R = jnp.asarray(R, jnp.float64)
     c = jnp.clip((jnp.trace(R) - 1.0) / 2.0, -1.0, 1.0)
     th = jnp.arccos(c)
@@ -68,8 +65,10 @@ def non_collinear(points, tol=1e-3) -> bool:
     return bool(s[1] > tol * s[0])
 
 
-def _interp(Y, dt, s):
-    """Linear interpolation of Y (T+1, ...) on t_k = k dt at times s (F,); NaN outside."""
+def interpolate_markers(Y: Float[np.ndarray, "T+1 k 3"], dt: float,
+                        s: Float[np.ndarray, "F"]) -> Float[np.ndarray, "F k 3"]:
+    """Marker positions ``Y`` (T+1, k, 3) on the step grid t_j = j dt, linearly interpolated at the times ``s``
+    (F,); NaN outside [0, T dt]. NumPy (the offset search and the experiment design's Jacobian)."""
     T = Y.shape[0] - 1
     x = s / dt
     i = np.clip(np.floor(x).astype(int), 0, T - 1)
@@ -93,7 +92,7 @@ def estimate_frame_and_offset(times, measured, Ysim, dt, *, max_offset=0.5, step
         np.arange(-max_offset, max_offset + 1e-12, step or float(np.median(np.diff(times)))))
     best = None
     for tau in cands:
-        S = _interp(Ysim, dt, times + tau)
+        S = interpolate_markers(Ysim, dt, times + tau)
         ok = vis & np.all(np.isfinite(S), axis=2)
         if ok.sum() < 3:
             continue

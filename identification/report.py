@@ -38,7 +38,7 @@ def write_identified_toml(robot_toml, values: dict, out, note: str = "") -> Path
 def plot_fit(result, path, marker: int = -1, names=None) -> Path:
     """Measured (registered into the model frame) vs simulated x, y, z of one marker (default: the last, the tip)
     for every recording, with the residuals below (the paper's Figs. 4-6 layout)."""
-    import matplotlib
+    import matplotlib  # heavy, only for the plot: not loaded by ``import identification``
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+import softjax as sj
 from softjax.errors import SoftjaxError
 from softjax.schedule import PressureSchedule
 
@@ -29,8 +30,6 @@ def synthesize_recording(model, schedule: PressureSchedule, duration: float, *, 
     (alpha, beta, young_modulus; default the robot's). ``frame_offset``: (rx, ry, rz) in degrees (rotation
     vector) and (tx, ty, tz) in mm, applied as y_mocap = R^T (y_model - t). ``dropout``: fraction of frames
     missing per marker, in gaps of ``gap_frames``."""
-    import softjax as sj
-
     robot = model.robot
     par = {"alpha": robot.rayleigh_alpha, "beta": robot.rayleigh_beta, "young_modulus": robot.young_modulus}
     par.update(parameters or {})

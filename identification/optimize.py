@@ -1,0 +1,256 @@
+"""The optimizer of the fit: optax L-BFGS directions (``scale_by_lbfgs``) with a weak-Wolfe line search in Python on
+one compiled value_and_grad (default), or optax Adam; stopping on the gradient or a stalled loss; rounds of the
+reduced model (the basis rebuilt at the estimate until the parameters settle); checkpoint and resume.
+
+Checkpoint file: a pickle of {"signature", "theta", "state", "history", "it", "round", "basis_at"}, written
+atomically after every iteration and round; a rerun of the same fit (same recordings and settings:
+:func:`signature`) resumes from it, any other ignores it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import pickle
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from softjax.errors import SoftjaxError
+
+__all__ = ["NoDecrease", "signature", "Checkpoint", "Descent", "Stopping", "OptimizerRun", "optimize"]
+
+
+class NoDecrease(SoftjaxError):
+    """The line search found no decrease of the loss: the optimizer stops (fit reported not converged)."""
+
+
+def signature(recs, settings) -> str:
+    """Hash of the recordings' markers and pressure logs and of ``settings``: the fit a checkpoint belongs to."""
+    h = hashlib.sha256(repr(settings).encode())
+    for r in recs:
+        h.update(np.ascontiguousarray(r.markers.positions).tobytes())
+        h.update(np.ascontiguousarray(r.pressures.values).tobytes())
+    return h.hexdigest()[:16]
+
+
+@dataclasses.dataclass
+class OptimizerRun:
+    """Where the optimizer is: ``theta`` (whitened coordinates), the optax ``state``, the ``history`` (one dict per
+    iteration), iterations ``it`` so far, the basis ``round`` and the parameters its basis was built at
+    (``basis_at``; None: the starting values), and how it ended."""
+
+    theta: object
+    state: object
+    history: list = dataclasses.field(default_factory=list)
+    it: int = 0
+    round: int = 1
+    basis_at: dict | None = None
+    small: int = 0  # consecutive iterations with a relative loss change below ftol
+    stopped: str = ""  # why the optimizer stopped early (a line search without decrease), if it did
+    rounds: list = dataclasses.field(default_factory=list)  # per round: iterations so far, parameters at its end
+    converged: bool = False
+    at_bounds: list = dataclasses.field(default_factory=list)
+
+
+class Checkpoint:
+    """The optimizer state in file ``path`` (None: no checkpoint) for the fit with ``signature``."""
+
+    def __init__(self, path, signature: str):
+        self.path = Path(path) if path else None
+        self.signature = signature
+
+    def load(self) -> dict | None:
+        """The saved state of this fit, or None (no file, unreadable, or another fit's)."""
+        if self.path is None or not self.path.exists():
+            return None
+        try:
+            saved = pickle.loads(self.path.read_bytes())
+        except Exception:
+            saved = None
+        if saved and saved.get("signature") == self.signature:
+            return saved
+        return None
+
+    def save(self, run: OptimizerRun) -> None:
+        if self.path is None:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(self.path.suffix + ".tmp")
+        tmp.write_bytes(pickle.dumps({"signature": self.signature, "theta": np.asarray(run.theta),
+                                      "state": run.state, "history": run.history, "it": run.it,
+                                      "round": run.round, "basis_at": run.basis_at}))
+        tmp.replace(self.path)
+
+
+class Descent:
+    """One optimizer iteration on ``loss(theta, V)`` (V: the reduced basis): ``optimizer`` "lbfgs" (optax's L-BFGS
+    direction, weak-Wolfe line search on the compiled loss) or "adam" (``learning_rate``). ``scale`` converts the
+    loss to mm^2 in messages."""
+
+    def __init__(self, loss, optimizer: str, learning_rate: float, scale: float):
+        self.value_and_grad = jax.jit(jax.value_and_grad(loss))  # the one compiled evaluation
+        if optimizer == "lbfgs":
+            self.opt = optax.scale_by_lbfgs()
+        elif optimizer == "adam":
+            self.opt = optax.adam(learning_rate)
+        else:
+            raise SoftjaxError(f"unknown optimizer {optimizer!r} (lbfgs, adam)")
+        self.kind = optimizer
+        self.update = jax.jit(self.opt.update)
+        self.scale = scale
+
+    def evaluate(self, theta, V):
+        v, g = self.value_and_grad(theta, V)
+        return float(v), g
+
+    def fresh_state(self, theta):
+        with jax.numpy_dtype_promotion("standard"):
+            st = self.opt.init(theta)
+            # optax's init and update disagree on some counters' dtypes under x64: cast to what update returns so
+            # that the jitted update is compiled once, not twice
+            out = jax.eval_shape(self.opt.update, theta, st, theta)[1]
+        return jax.tree_util.tree_map(lambda x, o: jnp.asarray(x, o.dtype), st, out)
+
+    def step(self, theta, state, V, value, grad):
+        """One iteration from (theta, value, grad): returns (theta, state, value, grad) at the new point."""
+        upd, state = self.update(grad, state, theta)
+        if self.kind == "adam":
+            th = theta - upd
+            v, g = self.evaluate(th, V)
+            return th, state, v, g
+        d = -upd  # descent direction
+        slope = float(jnp.vdot(grad, d))
+        if not slope < 0:  # memory gave an ascent direction: restart from steepest descent
+            d, slope = -grad, -float(jnp.vdot(grad, grad))
+        th, v, g = self._line_search(theta, d, slope, V, value)
+        return th, state, v, g
+
+    def _line_search(self, theta, d, slope, V, value):
+        """Weak Wolfe (Armijo c1 = 1e-4, curvature c2 = 0.9) by bisection / doubling along ``d``; else the best
+        decrease seen (:class:`NoDecrease` when there was none)."""
+        t, lo_t, hi_t = 1.0, 0.0, np.inf
+        best = None
+        for _ in range(30):
+            th = theta + t * d
+            v, g = self.evaluate(th, V)
+            if np.isfinite(v) and (best is None or v < best[1]):
+                best = (th, v, g)
+            if not np.isfinite(v) or v > value + 1e-4 * t * slope:
+                hi_t = t
+            elif float(jnp.vdot(g, d)) < 0.9 * slope:
+                lo_t = t
+            else:
+                return th, v, g
+            t = 0.5 * (lo_t + hi_t) if np.isfinite(hi_t) else 2.0 * t
+        if best is None or best[1] > value:
+            raise NoDecrease(f"the line search found no decrease of the loss from {value * self.scale:.6g} mm^2")
+        return best
+
+
+@dataclasses.dataclass
+class Stopping:
+    """When the optimizer stops: ``max_iter`` iterations in all; a round ends when the gradient's max norm is
+    <= ``gtol`` (1 + loss) or the relative loss change stays below ``ftol`` twice; at most ``max_rounds`` rounds,
+    done when the parameters moved by less than ``round_rtol`` over one."""
+
+    max_iter: int
+    gtol: float
+    ftol: float
+    max_rounds: int
+    round_rtol: float
+
+
+def _resume(run: OptimizerRun, saved: dict, sim) -> None:
+    run.theta, run.state = jnp.asarray(saved["theta"]), saved["state"]
+    run.history, run.it = saved["history"], saved["it"]
+    run.round, run.basis_at = saved.get("round", 1), saved.get("basis_at")
+    if sim.reduced and run.basis_at is not None:
+        sim.rebuild_basis(run.basis_at)
+
+
+def _iterate_round(run: OptimizerRun, objective, descent: Descent, sim, stop: Stopping, checkpoint: Checkpoint,
+                   bar, t_start: float) -> bool:
+    """Iterations of one round on the current basis; whether the round converged."""
+    value, grad = descent.evaluate(run.theta, sim.basis)  # the loss changes with the basis: re-evaluate
+    L0 = objective.L0
+    while run.it < stop.max_iter:
+        run.it += 1
+        try:
+            with jax.numpy_dtype_promotion("standard"):  # optax's L-BFGS mixes int32/int64 counters under x64
+                new, run.state, new_value, grad = descent.step(run.theta, run.state, sim.basis, value, grad)
+        except NoDecrease as e:  # stalled: end the fit here, reported as not converged
+            run.stopped = str(e)
+            run.history.append({"iteration": run.it, "round": run.round, "stopped": run.stopped})
+            return False
+        if not np.isfinite(new_value):
+            raise SoftjaxError(f"loss became non-finite at iteration {run.it} (parameters "
+                               f"{objective.parameters(new)})")
+        if not np.all(np.isfinite(np.asarray(grad))):
+            raise SoftjaxError(f"non-finite gradient at iteration {run.it}: {np.asarray(grad)}")
+        gn = float(jnp.max(jnp.abs(grad)))
+        rel = abs(value - new_value) / max(abs(new_value), 1e-300)
+        run.small = run.small + 1 if rel < stop.ftol else 0
+        run.theta, value = new, new_value
+        run.history.append({"iteration": run.it, "round": run.round, "loss_mm2": value * L0, "grad_inf": gn,
+                            "elapsed_s": time.perf_counter() - t_start,
+                            **{k: v for k, v in objective.parameters(run.theta).items()
+                               if k in objective.problem.space.fit}})
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{value * L0:.4g} mm2", round=run.round, refresh=False)
+        checkpoint.save(run)
+        if gn <= stop.gtol * (1.0 + value) or run.small >= 2:
+            return True
+    return False
+
+
+def _end_of_round(run: OptimizerRun, objective, sim, stop: Stopping, round_done: bool) -> bool:
+    """Bookkeeping at the end of a round; whether the fit is over (then ``run.converged`` is set)."""
+    fit = objective.problem.space.fit
+    cur = objective.parameters(run.theta)
+    run.at_bounds = objective.at_bounds(run.theta)
+    if run.at_bounds:  # the loss is flat outside the bounds: a "converged" fit there is no minimum
+        round_done = False
+    run.rounds.append({"round": run.round, "iterations": run.it, **{k: cur[k] for k in fit}})
+    if not sim.reduced:
+        run.converged = round_done and not run.stopped
+        return True
+    ref = run.basis_at
+    moved = ref is None or max(abs(cur[k] / ref[k] - 1) for k in fit) > stop.round_rtol
+    if round_done and not moved:
+        run.converged = True
+        return True
+    if run.it >= stop.max_iter or run.round >= stop.max_rounds or run.at_bounds or run.stopped:
+        run.converged = False
+        return True
+    run.basis_at, run.round, run.small = cur, run.round + 1, 0
+    return False
+
+
+def optimize(objective, descent: Descent, sim, stop: Stopping, checkpoint: Checkpoint, *, progress: bool,
+             t_start: float) -> OptimizerRun:
+    """Minimise ``objective`` (a :class:`~identification.problem.WhitenedLoss`) from phi = 0, or from the
+    checkpoint of the same fit, over rounds of the reduced basis of ``sim`` (one round for a full-order model)."""
+    theta = jnp.zeros(len(objective.problem.space.opt_idx))  # phi: whitened coordinates
+    run = OptimizerRun(theta, descent.fresh_state(theta))
+    saved = checkpoint.load()
+    if saved is not None:
+        _resume(run, saved, sim)
+    bar = tqdm(total=stop.max_iter, initial=run.it, desc="identify", unit="it", leave=False) if progress else None
+    while True:
+        round_done = _iterate_round(run, objective, descent, sim, stop, checkpoint, bar, t_start)
+        if _end_of_round(run, objective, sim, stop, round_done):
+            break
+        # next round: the reduced basis at the current estimate, a fresh L-BFGS memory
+        sim.rebuild_basis(run.basis_at)
+        run.state = descent.fresh_state(run.theta)
+        checkpoint.save(run)
+    if bar is not None:
+        bar.close()
+    return run

@@ -1,0 +1,467 @@
+"""The identification problem: recordings checked against the model, the simulation of their pressure logs, the
+registration (mocap frame and clock offset) of each recording, the parameter vector (log-space physical parameters,
+rotation vectors, translations, offsets) with its bounds, and the loss.
+
+Loss: mean over all visible (frame, marker) pairs of |R y_meas + t - y_sim(t_frame + offset)|^2, in mm^2. Variable
+projection: for every simulation the rigid transform (R, t) of each recording is the closed-form Kabsch optimum,
+held constant under differentiation (envelope theorem), so the optimizer sees only the physical parameters and
+optionally the time offsets (:class:`Problem`), in coordinates whitened by the Gauss-Newton matrix at the start
+(:class:`WhitenedLoss`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from softjax.errors import SoftjaxError
+from softjax.rollout import LinearRollout, NonlinearRollout, ReducedRollout, RolloutParams
+from softjax.schedule import PressureSchedule
+
+from .recordings import MarkerRecording
+from .registration import estimate_frame_and_offset, kabsch, rotation_matrix, rotation_vector
+
+__all__ = ["PARAMETERS", "Recording", "parse_parameters", "starting_values", "parameter_bounds", "time_offsets",
+           "check_recordings", "rollout_params", "marker_positions_at", "Simulation", "presearch_young_modulus",
+           "Observed", "InitialRegistration", "initial_registration", "ParameterSpace", "Problem", "WhitenedLoss"]
+
+PARAMETERS = ("alpha", "beta", "young_modulus")
+
+# the presearch grid of E, as factors of the starting value (x/÷ 3)
+_E_FACTORS = (1 / 3, 1 / 2, 1 / 1.4, 1.0, 1.4, 2.0, 3.0)
+
+
+@dataclasses.dataclass
+class Recording:
+    """One experiment: markers (mocap clock and frame) and the pressure log (its own clock)."""
+
+    markers: MarkerRecording
+    pressures: PressureSchedule
+    name: str = "recording"
+
+
+# ------------------------------------------------------------------------------------------------ checked inputs
+def parse_parameters(fit, action: str = "fit") -> list[str]:
+    """The parameters to fit from a comma-separated string or a sequence (error naming unknown ones)."""
+    fit = [f.strip() for f in (fit.split(",") if isinstance(fit, str) else fit)]
+    bad = [f for f in fit if f not in PARAMETERS]
+    if bad or not fit:
+        raise SoftjaxError(f"cannot {action} {bad or fit}; choose from {', '.join(PARAMETERS)}")
+    return fit
+
+
+def starting_values(robot, initial: dict | None) -> dict:
+    """The robot's alpha, beta, E overridden by ``initial``; all must be positive (they are fitted in log space)."""
+    p0 = {"alpha": robot.rayleigh_alpha, "beta": robot.rayleigh_beta, "young_modulus": robot.young_modulus}
+    p0.update(initial or {})
+    for k, v in p0.items():
+        if not (np.isfinite(v) and v > 0):
+            raise SoftjaxError(f"initial {k} = {v!r} must be positive (parameters are fitted in log space)")
+    return p0
+
+
+def parameter_bounds(p0: dict, bounds: dict | None) -> dict:
+    """(lower, upper) per parameter: x/÷ 10 of the start unless given in ``bounds``."""
+    lo_hi = {k: (p0[k] / 10.0, p0[k] * 10.0) for k in PARAMETERS}
+    lo_hi.update(bounds or {})
+    return lo_hi
+
+
+def time_offsets(time_offset, n: int) -> list:
+    """The clock offset option per recording ("auto" or seconds) from one value or a list of ``n``."""
+    offs = time_offset if isinstance(time_offset, (list, tuple)) else [time_offset] * n
+    if len(offs) != n:
+        raise SoftjaxError(f"{len(offs)} time offsets for {n} recordings")
+    return offs
+
+
+def check_recordings(model, recordings, offsets, max_offset: float) -> list[Recording]:
+    """The recordings with their markers in the model's order, after the checks that need no simulation: the
+    markers and actuators are the robot's, some marker is visible, and the pressure log covers the markers."""
+    recs = []
+    for r, off in zip(recordings, offsets):
+        mk = r.markers.select(model.marker_names)
+        recs.append(Recording(mk, r.pressures, r.name))
+        if list(r.pressures.actuator_names) != list(model.cavity_names):
+            raise SoftjaxError(f"{r.name}: pressure log actuators {list(r.pressures.actuator_names)} differ from the "
+                               f"robot's {model.cavity_names}")
+        if not np.any(mk.visible):
+            raise SoftjaxError(f"{r.name}: no marker is visible in any frame (nothing to fit)")
+        # the log must cover the marker span (on the pressure clock, within the offset search): a zero-order hold
+        # past its end would silently hold the last pressures
+        slack, shift = (max_offset, 0.0) if off == "auto" else (0.0, float(off))
+        t_mk = mk.times[np.any(mk.visible, axis=1)]
+        t_log = r.pressures.times
+        if t_log[-1] < t_mk[-1] + shift - slack - 1e-9 or t_log[0] > t_mk[0] + shift + slack + 1e-9:
+            raise SoftjaxError(f"{r.name}: the pressure log ({t_log[0]:.3g}-{t_log[-1]:.3g} s) does not cover the "
+                               f"markers ({t_mk[0]:.3g}-{t_mk[-1]:.3g} s on their clock"
+                               + (f", +{shift:g} s offset" if shift else "") + ")")
+    return recs
+
+
+# ---------------------------------------------------------------------------------------------------- simulation
+def rollout_params(robot, phys: dict) -> RolloutParams:
+    """Rollout parameters: alpha, beta, E from ``phys``, Poisson's ratio and density the robot's."""
+    return RolloutParams(phys["young_modulus"], robot.poisson_ratio, robot.density, phys["alpha"], phys["beta"])
+
+
+def marker_positions_at(Y, Yd, times, dt, T):
+    """Simulated markers at ``times`` (pressure clock) from the step grid: cubic Hermite with the marker velocities
+    ``Yd`` when given (error O(dt^4)), else linear interpolation."""
+    s = jnp.asarray(times) / dt
+    k0 = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, T - 1)
+    w = (s - k0.astype(s.dtype))[:, None, None]
+    if Yd is None:
+        return (1 - w) * Y[k0] + w * Y[k0 + 1]
+    w2, w3 = w * w, w * w * w
+    return ((2 * w3 - 3 * w2 + 1) * Y[k0] + (w3 - 2 * w2 + w) * dt * Yd[k0]
+            + (3 * w2 - 2 * w3) * Y[k0 + 1] + (w3 - w2) * dt * Yd[k0 + 1])
+
+
+class Simulation:
+    """The model's markers under each recording's pressure log, on the step grid t_k = k dt.
+
+    ``simulator``: "reduced" (:class:`softjax.ReducedRollout` about the starting values ``p0``, the step averages of
+    the log held over each step; the basis ``basis`` is rebuilt between rounds), "linear" or "nonlinear" (full
+    order, the log sampled at the steps). Calling it with a dict of alpha, beta, E returns per recording (markers
+    (T+1, k, 3), marker velocities or None); :attr:`jitted` is the compiled call."""
+
+    def __init__(self, model, recs, offsets, p0: dict, *, simulator: str, dt: float, integrator: str,
+                 n_modes: int, max_offset: float):
+        self.robot = model.robot
+        self.dt = dt
+        self.n_modes = n_modes
+        self.reduced = simulator == "reduced"
+        if self.reduced:
+            self.rollout = ReducedRollout(model, dt, reference=rollout_params(self.robot, p0), n_modes=n_modes)
+        else:
+            Roll = {"linear": LinearRollout, "nonlinear": NonlinearRollout}.get(simulator)
+            if Roll is None:
+                raise SoftjaxError(f"unknown simulator {simulator!r} (reduced, linear, nonlinear)")
+            self.rollout = Roll(model, dt, integrator)
+        self.inputs = []  # per recording: the pressures on the step grid and the number of steps
+        for r, off in zip(recs, offsets):
+            t_end = r.markers.times[-1] + (max_offset if off == "auto" else float(off)) + 2 * dt
+            T = int(np.ceil(max(t_end, dt) / dt))
+            if self.reduced:  # zero-order hold of the step average (exact when the log's steps fall on the grid)
+                sub = (np.arange(T + 1)[:, None] + (np.arange(8) + 0.5)[None, :] / 8) * dt
+                Z = r.pressures.sample(sub.reshape(-1)).reshape(T + 1, 8, -1).mean(axis=1)
+                Z[0] = r.pressures.sample(np.zeros(1))[0]  # the initial equilibrium is under the pressures at t = 0
+            else:
+                Z = r.pressures.sample(np.arange(T + 1) * dt)
+            self.inputs.append((jnp.asarray(Z), T))
+        self.basis = self.rollout.V if self.reduced else None  # the current reduced basis (rebuilt between rounds)
+        self.jitted = jax.jit(self.__call__)
+
+    @property
+    def steps(self) -> list[int]:
+        """Per recording the number of steps T of its simulation."""
+        return [T for _, T in self.inputs]
+
+    def __call__(self, phys: dict, V=None):
+        """Per recording (markers on the step grid, marker velocities or None)."""
+        p = rollout_params(self.robot, phys)
+        if self.reduced:
+            return [self.rollout(p, Z, rates=True, basis=self.basis if V is None else V) for Z, _ in self.inputs]
+        return [(self.rollout(p, Z), None) for Z, _ in self.inputs]
+
+    def basis_at(self, phys: dict, n_modes: int | None = None):
+        """The reduced basis of the linearization at ``phys`` (with ``n_modes`` modes, default the fit's)."""
+        if n_modes is None:
+            return jnp.asarray(self.rollout.basis_at(rollout_params(self.robot, phys)))
+        n_saved = self.rollout.n_modes
+        self.rollout.n_modes = n_modes
+        try:
+            return jnp.asarray(self.rollout.basis_at(rollout_params(self.robot, phys)))
+        finally:
+            self.rollout.n_modes = n_saved
+
+    def rebuild_basis(self, phys: dict) -> None:
+        """Reduced model: the basis at the estimate ``phys`` for the next round."""
+        self.basis = self.basis_at(phys)
+
+
+def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_offset: float, frame: str):
+    """Coarse global start for E: on a lightly damped arm the loss is multimodal in E (the ringing's phase drifts
+    with the frequency), and from a start off by ~2x the optimizer settles where the damping is maxed out to hide the
+    phase error (measured: beta on its x10 bound); also the offset and frame estimates are biased by a wrong
+    stiffness. So E is grid-searched over x/÷ 3 of ``p0`` (with the offset/frame estimate at each value).
+
+    Returns (best E, its simulation, the grid as [(E, rms of the frame/offset fit)])."""
+    best = None
+    grid = []
+    for fac in _E_FACTORS:
+        trial = dict(p0, young_modulus=p0["young_modulus"] * fac)
+        out = sim.jitted(trial, sim.basis)
+        Ys = [np.asarray(y) for y, _ in out]
+        tot = 0.0
+        for r, Y, off in zip(recs, Ys, offsets):
+            m = r.markers
+            tot += estimate_frame_and_offset(m.times, m.positions, Y, sim.dt, max_offset=max_offset,
+                                             offset=None if off == "auto" else float(off),
+                                             rigid=frame != "fixed")[3] ** 2
+        grid.append((trial["young_modulus"], float(np.sqrt(tot / len(recs)))))
+        if best is None or tot < best[0]:
+            best = (tot, trial["young_modulus"], out)
+    return best[1], best[2], grid
+
+
+# -------------------------------------------------------------------------------------------------- registration
+@dataclasses.dataclass
+class Observed:
+    """One recording as the loss sees it: marker ``times`` (F,) on the mocap clock, positions ``meas`` (F, k, 3)
+    with gaps zeroed, ``mask`` (F, k) 1 where visible and inside the simulated span, ``steps`` of its simulation."""
+
+    times: Float[Array, "F"]
+    meas: Float[Array, "F k 3"]
+    mask: Float[Array, "F k"]
+    steps: int
+
+
+@dataclasses.dataclass
+class InitialRegistration:
+    """Per recording the starting frame and clock offset: (rotation vector, translation in m, offset in s) in
+    ``geometry``, the offsets ``taus`` the fitted ones are relative to, how the frame is found (``methods``)."""
+
+    geometry: list
+    taus: list
+    methods: list
+    observed: list  # Observed per recording (its mask from the starting offset)
+
+    @property
+    def can_rotate(self) -> list[bool]:
+        """Per recording whether the rotation is determined (markers not collinear)."""
+        return [not m.startswith("translation") for m in self.methods]
+
+    @property
+    def n_samples(self) -> float:
+        """Number of fitted coordinates (3 per visible (frame, marker) pair inside the simulated span)."""
+        return float(sum(float(d.mask.sum()) for d in self.observed) * 3)
+
+
+def _starting_frame(m: MarkerRecording, Y, off, *, frame: str, dt: float, max_offset: float):
+    """(R, t, offset, method) of one recording from the simulation ``Y`` with the starting values."""
+    if frame == "fixed" or frame == "fit":
+        R, t = np.eye(3), np.zeros(3)
+        tau = 0.0 if off == "auto" else float(off)
+        if off == "auto":
+            _, _, tau, _, _ = estimate_frame_and_offset(m.times, m.positions, Y, dt, max_offset=max_offset)
+        method = "identity (fixed)" if frame == "fixed" else "closed-form optimum at every evaluation"
+    elif frame == "auto":
+        R, t, tau, _, method = estimate_frame_and_offset(m.times, m.positions, Y, dt, max_offset=max_offset,
+                                                         offset=None if off == "auto" else float(off))
+        method += ", then the closed-form optimum at every evaluation"
+    else:
+        raise SoftjaxError(f"unknown frame option {frame!r} (auto, fit, fixed)")
+    return R, t, tau, method
+
+
+def initial_registration(recs, Y0, offsets, steps, *, frame: str, dt: float,
+                         max_offset: float) -> InitialRegistration:
+    """Frame and clock offset of each recording from the simulation ``Y0`` with the (pre-searched) starting
+    values, and the recordings as the loss sees them."""
+    geo0, taus, methods, observed = [], [], [], []
+    for r, T, Y, off in zip(recs, steps, Y0, offsets):
+        m = r.markers
+        R, t, tau, method = _starting_frame(m, Y, off, frame=frame, dt=dt, max_offset=max_offset)
+        geo0.append((rotation_vector(R), t, tau))
+        taus.append(tau)
+        methods.append(method)
+        s = m.times + tau
+        inside = (s >= 0) & (s <= T * dt - dt)
+        observed.append(Observed(times=jnp.asarray(m.times), meas=jnp.asarray(np.nan_to_num(m.positions)),
+                                 mask=jnp.asarray((m.visible & inside[:, None]).astype(np.float64)), steps=T))
+    return InitialRegistration(geo0, taus, methods, observed)
+
+
+# ---------------------------------------------------------------------------------------------- parameter vector
+class ParameterSpace:
+    """The full parameter vector theta: log(p / p0) of the fitted physical parameters, then per recording the
+    rotation vector (rad), translation (mm) and, with ``fit_time_offset``, the clock offset relative to the start
+    (10 ms); the optimizer's subvector (indices ``opt_idx``: the physical parameters and the offsets) with bounds."""
+
+    def __init__(self, fit: list, p0: dict, lo_hi: dict, registration: InitialRegistration, *, rot_fit: bool,
+                 fit_time_offset: bool):
+        self.fit, self.p0, self.fit_time_offset = fit, p0, fit_time_offset
+        n_rec = len(registration.geometry)
+        self.nphys = nphys = len(fit)
+        self.ngeo = ngeo = 7 if fit_time_offset else 6
+        theta0 = np.zeros(nphys + ngeo * n_rec)
+        for i, (w, t, tau) in enumerate(registration.geometry):
+            j = nphys + ngeo * i
+            theta0[j:j + 3] = w
+            theta0[j + 3:j + 6] = t / 1e-3
+            if fit_time_offset:
+                theta0[j + 6] = 0.0
+        self.theta0 = theta0
+        # which geometric entries are fitted (the rotation of collinear markers is not determined)
+        geo_mask = np.ones(len(theta0))
+        for i, can_rot in enumerate(registration.can_rotate):
+            j = nphys + ngeo * i
+            if not rot_fit or not can_rot:
+                geo_mask[j:j + 3] = 0.0
+            if not rot_fit:
+                geo_mask[j + 3:j + 6] = 0.0
+        self.geo_mask = geo_mask
+        lo = np.full(len(theta0), -np.inf)
+        hi = np.full(len(theta0), np.inf)
+        for i, k in enumerate(fit):
+            lo[i], hi[i] = np.log(lo_hi[k][0] / p0[k]), np.log(lo_hi[k][1] / p0[k])
+        self.lo, self.hi = lo, hi
+        opt_idx = list(range(nphys)) + ([nphys + ngeo * i + 6 for i in range(n_rec)] if fit_time_offset else [])
+        self.opt_idx = np.asarray(opt_idx, dtype=int)
+        self.lo_o, self.hi_o = jnp.asarray(lo[self.opt_idx]), jnp.asarray(hi[self.opt_idx])
+
+    def start(self):
+        """The optimizer's subvector at the start."""
+        return jnp.asarray(self.theta0)[self.opt_idx]
+
+    def offset(self, i: int) -> int:
+        """Index of recording ``i``'s geometric entries in theta."""
+        return self.nphys + self.ngeo * i
+
+    def phys_of(self, theta) -> dict:
+        """alpha, beta, E (JAX scalars) at ``theta`` (the unfitted ones at their starting values)."""
+        ph = {k: jnp.asarray(self.p0[k], jnp.float64) for k in PARAMETERS}
+        for i, k in enumerate(self.fit):
+            ph[k] = self.p0[k] * jnp.exp(theta[i])
+        return ph
+
+    def floats_of(self, theta) -> dict:
+        """:meth:`phys_of` as Python floats."""
+        return {k: float(v) for k, v in self.phys_of(theta).items()}
+
+    def full_theta(self, th_opt, frames):
+        """theta from the optimizer's subvector and per recording (rotation vector, translation in m)."""
+        th = jnp.asarray(self.theta0).at[self.opt_idx].set(th_opt)
+        for i, (w, t) in enumerate(frames):
+            j = self.offset(i)
+            th = th.at[j:j + 3].set(w).at[j + 3:j + 6].set(t / 1e-3)
+        return th
+
+    def at_bounds(self, theta) -> list[str]:
+        """The physical parameters on a bound at ``theta``."""
+        th = np.asarray(theta)
+        lo, hi = self.lo, self.hi
+        return [k for i, k in enumerate(self.fit) if th[i] <= lo[i] + 1e-9 or th[i] >= hi[i] - 1e-9]
+
+
+# ------------------------------------------------------------------------------------------------------ the loss
+class Problem:
+    """Residuals and loss of the fit: the simulation, the recordings as observed, their starting registration and
+    the parameter space."""
+
+    def __init__(self, sim: Simulation, registration: InitialRegistration, space: ParameterSpace, *, rot_fit: bool):
+        self.sim, self.space, self.rot_fit = sim, space, rot_fit
+        self.observed = registration.observed
+        self.taus = registration.taus
+        self.can_rot = registration.can_rotate
+        self.dt = sim.dt
+        self.n_total = registration.n_samples
+
+    def _tau(self, i: int, th):
+        """Recording ``i``'s clock offset at the full parameter vector ``th``."""
+        return self.taus[i] + (th[self.space.offset(i) + 6] * 1e-2 if self.space.fit_time_offset else 0.0)
+
+    def residuals(self, Ys, theta):
+        """Masked residuals R y_meas + t - y_sim (m), flattened over recordings, frames, markers, coordinates."""
+        sp = self.space
+        out = []
+        for i, (d, (Y, Yd)) in enumerate(zip(self.observed, Ys)):
+            j = sp.offset(i)
+            g = theta[j:j + sp.ngeo]
+            R = rotation_matrix(g[:3])
+            t = g[3:6] * 1e-3
+            tau = self.taus[i] + (g[6] * 1e-2 if sp.fit_time_offset else 0.0)
+            ys = marker_positions_at(Y, Yd, d.times + tau, self.dt, d.steps)
+            ym = d.meas @ R.T + t
+            out.append(((ym - ys) * d.mask[:, :, None]).reshape(-1))
+        return jnp.concatenate(out)
+
+    def best_frames(self, Ys, th_opt):
+        """Per recording (rotation vector, translation) minimising the loss for the simulation ``Ys``."""
+        sp = self.space
+        th = jnp.asarray(sp.theta0).at[sp.opt_idx].set(th_opt)
+        out = []
+        for i, (d, (Y, Yd)) in enumerate(zip(self.observed, Ys)):
+            j = sp.offset(i)
+            tau = self._tau(i, th)
+            Q = jax.lax.stop_gradient(marker_positions_at(Y, Yd, d.times + tau, self.dt, d.steps))
+            w = d.mask[:, :, None]
+            P = d.meas
+            if not self.rot_fit:
+                out.append((th[j:j + 3], th[j + 3:j + 6] * 1e-3))
+                continue
+            if not self.can_rot[i]:
+                W = jnp.sum(w)
+                out.append((jnp.zeros(3), jnp.sum(w * (Q - P), (0, 1)) / W))
+                continue
+            R, t = kabsch(P.reshape(-1, 3), Q.reshape(-1, 3), d.mask.reshape(-1))
+            out.append((rotation_vector(R), t))
+        return out
+
+    def projected(self, Ys, th_opt):
+        """The full theta at ``th_opt`` with the frames at their closed-form optimum for the simulation ``Ys``."""
+        return self.space.full_theta(th_opt, self.best_frames(Ys, th_opt))
+
+    def optimum(self, th_opt, V):
+        """The full theta at ``th_opt`` (simulated with basis ``V``), frames at their optimum (traceable)."""
+        return self.projected(self.sim(self.space.phys_of(th_opt), V), th_opt)
+
+    def loss_mm2(self, th_opt, V=None):
+        """Mean squared marker error (mm^2) at the optimizer's subvector ``th_opt`` (clipped to the bounds)."""
+        th_opt = jnp.clip(th_opt, self.space.lo_o, self.space.hi_o)  # line-search trials never leave the bounds
+        Ys = self.sim(self.space.phys_of(th_opt), V)
+        r = self.residuals(Ys, self.projected(Ys, th_opt))
+        return jnp.sum(r**2) / self.n_total * 1e6
+
+    def vp_residuals(self, th_opt):
+        """Residuals at ``th_opt`` with the frames re-fitted (compiled simulation, current basis)."""
+        Ys = self.sim.jitted(self.space.phys_of(th_opt), self.sim.basis)
+        return self.residuals(Ys, self.projected(Ys, th_opt))
+
+
+class WhitenedLoss:
+    """The loss in whitened coordinates phi, theta = theta_start + S phi (clipped to the bounds), normalised to
+    O(1) at the start so that the first L-BFGS trial step is moderate.
+
+    Alpha and beta (and E with the offset) are strongly correlated, so S S^T = (J^T J)^-1 from the Gauss-Newton
+    matrix at the start (J by central differences, frames re-fitted): the loss Hessian in phi is ~ I."""
+
+    def __init__(self, problem: Problem, sim0):
+        self.problem = problem
+        sp = problem.space
+        th_start = sp.start()  # the initial loss from the start simulation (no extra compilation)
+        r_start = problem.residuals(sim0, problem.projected(sim0, th_start))
+        self.L0 = L0 = float(jnp.sum(r_start**2) / problem.n_total * 1e6)
+        if not np.isfinite(L0) or L0 <= 0:
+            raise SoftjaxError(f"initial loss is {L0!r}: check the recordings and the initial parameters")
+        cols = []
+        for i in range(len(sp.opt_idx)):
+            e = jnp.zeros(len(sp.opt_idx)).at[i].set(1e-3)
+            cols.append((problem.vp_residuals(th_start + e) - problem.vp_residuals(th_start - e)) / 2e-3)
+        Jst = np.stack([np.asarray(c) for c in cols], 1)
+        Hgn = Jst.T @ Jst
+        Hgn = Hgn + 1e-12 * np.trace(Hgn) * np.eye(len(Hgn))
+        w_h, Q_h = np.linalg.eigh(Hgn)
+        # scaled so that the normalised loss has unit Hessian in phi: loss ~ |r|^2 / |r_start|^2
+        self.S = jnp.asarray(Q_h / np.sqrt(np.clip(w_h, 1e-300, None)) * np.sqrt(float(jnp.sum(r_start**2)) / 2.0))
+        self.th_start = th_start
+
+    def to_theta(self, phi):
+        """The optimizer's subvector of theta at ``phi``."""
+        return jnp.clip(self.th_start + self.S @ phi, self.problem.space.lo_o, self.problem.space.hi_o)
+
+    def __call__(self, phi, V=None):
+        return self.problem.loss_mm2(self.to_theta(phi), V) / self.L0
+
+    def parameters(self, phi) -> dict:
+        """alpha, beta, E (floats) at ``phi``."""
+        return self.problem.space.floats_of(self.to_theta(phi))
+
+    def at_bounds(self, phi) -> list[str]:
+        return self.problem.space.at_bounds(self.to_theta(phi))
