@@ -191,8 +191,9 @@ def _newton_program(model: FEModel, solver):
                 "counts": c["counts"]}
 
     def program(u_start, has_start, mat, z, g, rtol, max_iter, min_inc):
-        """Warm start at the full load (if ``has_start``), else adaptive load stepping from rest (the load factor
-        halved on failure, bisecting towards the smallest failed one, doubled on success)."""
+        """Warm start at the full load (if ``has_start``), else adaptive load stepping from rest: the increment is
+        halved on failure (never reaching the failed load factor again from the same start) and doubled on
+        success."""
         first = jax.lax.cond(has_start, lambda: newton(u_start, mat, z, g, rtol, max_iter),
                              lambda: {"u": u_start, "conv": jnp.bool_(False), "it": jnp.int32(0),
                                       "res": jnp.float64(jnp.inf), "reason": jnp.int32(0),
@@ -218,7 +219,9 @@ def _newton_program(model: FEModel, solver):
             ok = r["conv"]
             inc_new = jnp.where(ok, jnp.minimum(2.0 * inc, 1.0), 0.5 * inc)
             return {"lam": jnp.where(ok, target, lam), "inc": inc_new,
-                    "failed_at": jnp.where(ok, failed_at, jnp.minimum(failed_at, target)),
+                    # a failure is evidence against a target only from the start it was tried from: a success
+                    # forgets it (else the steps bisect towards it without end, Zeno-like, measured)
+                    "failed_at": jnp.where(ok, 2.0, jnp.minimum(failed_at, target)),
                     "u": jnp.where(ok, r["u"], c["u"]), "steps": c["steps"] + ok.astype(jnp.int32),
                     "it": c["it"] + r["it"], "res": r["res"], "reason": jnp.where(ok, 0, r["reason"]),
                     "counts": c["counts"] + r["counts"], "failed": ~ok & (inc_new < min_inc), "target": target}

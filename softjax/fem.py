@@ -23,7 +23,8 @@ import scipy.sparse as sp
 
 from ._typing import Pressures, Vector
 from .errors import MeshError
-from .mesh import MeshTet, locate_points, oriented_cavity_surface
+from .mesh import MeshTet, load_mesh, locate_points, oriented_cavity_surface
+from .robot import tip_marker
 
 __all__ = ["Material", "lame", "neo_hookean_density", "FEModel"]
 
@@ -223,16 +224,12 @@ class FEModel:
     @property
     def tip_index(self) -> int:
         """Index of the tracked marker ("tip", else the last one) in :attr:`marker_names`."""
-        from .robot import tip_marker
-
         return self.marker_names.index(tip_marker(self.marker_names))
 
     # ------------------------------------------------------------------ construction helpers
     @classmethod
     def from_robot(cls, robot, mesh: MeshTet | None = None) -> "FEModel":
         """Model of a :class:`~softjax.robot.Robot`: loads the mesh, clamps ``fixed``, adds cavities and markers."""
-        from .mesh import load_mesh
-
         if mesh is None:
             mesh = load_mesh(robot.mesh_file, robot.mesh_units)
         if robot.fixed is not None:

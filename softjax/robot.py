@@ -61,7 +61,7 @@ class Robot:
     @property
     def material(self):
         """The robot's :class:`~softjax.fem.Material` (E in Pa, nu, rho in kg/m^3)."""
-        from .fem import Material
+        from .fem import Material  # here: fem.py imports this module
 
         return Material(self.young_modulus, self.poisson_ratio, self.density)
 

@@ -8,13 +8,18 @@ import numpy as np
 
 from ._config import FITTED, ID_CLOCK_OFFSET_S, ID_FRAME_OFFSET, ID_PRESSURE_FRACTION
 from ._run import ReproduceRun
+from .. import control as C
+from .. import experiments as X
+from ..equilibrium import solve_equilibrium
+from ..linearize import linearize
+from ..rom import reduce_linearization
+from ..schedule import PressureSchedule
 
 __all__ = ["run_identification"]
 
 
 def _demo_schedule(run: ReproduceRun):
     """Pressure steps of three cavities (one per segment) at ID_PRESSURE_FRACTION of the smallest max_pressure."""
-    from ..schedule import PressureSchedule
 
     names = run.model.cavity_names
     tt = np.array([0.0, 0.3, 1.2, 2.1])
@@ -40,8 +45,6 @@ def _fit(run: ReproduceRun):
 
 def _linearization_of(run: ReproduceRun, material, alpha, beta):
     """Linearization at the gravity equilibrium of the arm with ``material`` and Rayleigh ``alpha``, ``beta``."""
-    from ..equilibrium import solve_equilibrium
-    from ..linearize import linearize
 
     model = run.model
     return linearize(model, solve_equilibrium(model, material).u, np.zeros(model.m), material, alpha=alpha,
@@ -52,9 +55,6 @@ def run_identification(run: ReproduceRun, rom, ctrl, z_curled) -> dict:
     """The demo (module docstring) as the ``identification`` stage; writes ``identification_fit.png`` and
     ``identified_to_rest.png``. ``rom``: the controller's ROM (its basis is reused), ``ctrl``: the nominal
     controller, ``z_curled``: the curled pose's pressures (the start of the step to rest)."""
-    from .. import control as C
-    from .. import experiments as X
-    from ..rom import reduce_linearization
 
     S, robot, hidden = run.settings, run.robot, run.hidden
 

@@ -10,6 +10,7 @@ from ..errors import SoftjaxError
 from ._config import PAPER_CIRCLE_MAX_ERROR_M, PAPER_TABLE1
 from ._run import ReproduceRun
 from ._stages import snapshot_amplitude
+from ..modes import modal_damping_ratios
 
 __all__ = ["collect_metrics", "check_contract_keys"]
 
@@ -17,7 +18,6 @@ __all__ = ["collect_metrics", "check_contract_keys"]
 def collect_metrics(run: ReproduceRun, st: dict, li: dict, red: dict, sy: dict, exps: dict, idr: dict) -> dict:
     """The metrics dict from the stages' results (statics, linearization, reduction, synthesis, experiments,
     identification)."""
-    from ..modes import modal_damping_ratios
 
     model, robot, zmax, cache = run.model, run.robot, run.zmax, run.cache
     freqs, rom = li["freqs"], red["rom"]

@@ -13,6 +13,8 @@ import numpy as np
 
 from ._cache import StageCache, source_hash
 from ._config import experiment_settings, hidden_parameters, shipped_robot_path
+from ..fem import FEModel
+from ..robot import load_robot
 
 __all__ = ["ReproduceRun", "start_run"]
 
@@ -37,8 +39,6 @@ class ReproduceRun:
 def start_run(mesh: str, out: Path, vtu: bool) -> ReproduceRun:
     """Load the shipped arm, open the stage cache (keyed by the robot TOML, the mesh and the source) and print the
     model's size."""
-    from ..fem import FEModel
-    from ..robot import load_robot
 
     t_start = time.perf_counter()
     out = Path(out)

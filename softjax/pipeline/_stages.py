@@ -15,6 +15,17 @@ import numpy as np
 
 from ._figures import plot_circle, plot_open_loop, plot_singular_values, plot_workspace, render_arm
 from ._run import ReproduceRun
+from .. import control as C
+from .. import experiments as X
+from ..equilibrium import solve_equilibrium
+from ..io import write_vtu
+from ..io import write_vtu_series
+from ..kinematics import state_summary
+from ..linearize import linearize
+from ..modes import lowest_modes
+from ..pod import pod_from_file
+from ..rom import reduce_linearization
+from ..snapshots import generate_snapshots
 
 __all__ = ["TASKS", "run_statics", "run_linearization", "snapshot_amplitude", "run_reduction", "run_synthesis",
            "run_experiments", "curled_pressures", "write_experiment_figures"]
@@ -26,8 +37,6 @@ TASKS = ("to-rest", "to-curled", "circle")
 # ----------------------------------------------------------------------------------------------- statics
 def _single_cavities(run: ReproduceRun, u_rest) -> dict:
     """Each cavity alone at its max_pressure, from the gravity equilibrium ``u_rest``."""
-    from ..equilibrium import solve_equilibrium
-    from ..kinematics import state_summary
 
     model = run.model
     singles = {}
@@ -46,7 +55,6 @@ def _single_cavities(run: ReproduceRun, u_rest) -> dict:
 
 def _workspace(run: ReproduceRun, u_rest, tip_rest, singles) -> list:
     """Tip workspace: single cavities and neighbouring pairs (same segment, adjacent azimuth) up to max_pressure."""
-    from ..equilibrium import solve_equilibrium
 
     model, tip = run.model, run.model.tip_index
     workspace = []
@@ -72,8 +80,6 @@ def _workspace(run: ReproduceRun, u_rest, tip_rest, singles) -> list:
 def run_statics(run: ReproduceRun) -> dict:
     """Gravity equilibrium, single cavities at max_pressure and the tip workspace (Fig. 3); writes
     ``equilibrium_gravity.vtu``."""
-    from ..equilibrium import solve_equilibrium
-    from ..io import write_vtu
 
     model = run.model
 
@@ -94,8 +100,6 @@ def run_statics(run: ReproduceRun) -> dict:
 # ----------------------------------------------------------------------------------------------- linearization
 def run_linearization(run: ReproduceRun, st: dict) -> dict:
     """Linearization at the gravity equilibrium and the 6 lowest frequencies; writes ``lin.npz``."""
-    from ..linearize import linearize
-    from ..modes import lowest_modes
 
     model = run.model
 
@@ -121,10 +125,6 @@ def run_reduction(run: ReproduceRun, lin) -> dict:
 
     The snapshot file (tens of MB) is made only when the reduction is (re)computed, and removed after the POD.
     """
-    from ..modes import lowest_modes
-    from ..pod import pod_from_file
-    from ..rom import reduce_linearization
-    from ..snapshots import generate_snapshots
 
     cache, S = run.cache, run.settings
     snap_amp = snapshot_amplitude(run)
@@ -165,8 +165,6 @@ def run_reduction(run: ReproduceRun, lin) -> dict:
 def run_synthesis(run: ReproduceRun, lin, red: dict) -> dict:
     """Controller + observer on the modal ROM (an invariant subspace, see the report) with its full-order checks, and
     the POD ROM's controller for comparison, both on the linear full-order plant; writes ``ctrl.npz``."""
-    from .. import control as C
-    from .. import experiments as X
 
     S = run.settings
 
@@ -192,8 +190,6 @@ def run_synthesis(run: ReproduceRun, lin, red: dict) -> dict:
 def run_experiments(run: ReproduceRun, lin, ctrl) -> dict:
     """The closed-loop experiments (:data:`TASKS`) on the nonlinear full-order plant, one stage each; with
     ``run.vtu`` also their VTU series (``vtu/<task>/series.pvd``)."""
-    from .. import experiments as X
-    from ..io import write_vtu_series
 
     S, vtu = run.settings, run.vtu
 
@@ -228,8 +224,6 @@ def curled_pressures(exps: dict) -> np.ndarray:
 
 def write_experiment_figures(run: ReproduceRun, st: dict, exps: dict) -> None:
     """Figs. 7, 8, 9, 4/5 (open loop), the arm at rest and curled (Fig. 3) and the tip workspace."""
-    from .. import experiments as X
-    from ..equilibrium import solve_equilibrium
 
     out, model = run.out, run.model
     X.plot_experiment(exps["to-rest"], out / "fig7_to_rest.png", title="to rest (Fig. 7), nonlinear full-order plant")
