@@ -3,7 +3,7 @@
 fits through softjax's differentiable simulator, Gauss-Newton standard errors, synthetic recordings, and the design
 of recordings that make the parameters identifiable (predicted Cramér-Rao bounds)."""
 
-import softjax as _softjax  # noqa: F401  (x64 and CPU settings)
+import softjax as _softjax  # noqa: F401  (float64, set by softjax)
 
 from .recordings import MarkerRecording, RecordingError, read_markers, read_pressures, write_pressures_csv
 from .registration import estimate_frame_and_offset, kabsch, rotation_matrix, rotation_vector
