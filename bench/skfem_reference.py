@@ -13,14 +13,24 @@ import numpy as np
 import scipy.sparse.linalg as spla
 
 
-def solve_cantilever_skfem(points, tets, fixed_nodes, E, nu, rho, g, *, load_steps=10, rtol=1e-10, max_iter=30):
-    """Returns (u (N,3), newton iterations, seconds). Same convergence test as softjax: ||r|| <= rtol ||f_ext||."""
+def solve_cantilever_skfem(points, tets, fixed_nodes, E, nu, rho, g, *, load_steps=10, rtol=1e-10, max_iter=30,
+                           element="P1", quadrature=None):
+    """Returns (u (N,3), newton iterations, seconds). Same convergence test as softjax: ||r|| <= rtol ||f_ext||.
+
+    ``element="P2"``: scikit-fem's ElementTetP2 on the same vertex mesh; u then has one row per vertex, then one per
+    edge of ``skfem.MeshTet(points.T, tets.T).edges`` (columns: vertex pairs), and ``fixed_nodes`` (vertices) also
+    fixes the edges between two fixed vertices. ``quadrature``: (points (3, Q) on the reference tet, weights (Q,)
+    summing to 1/6), default the lowest order exact for the element's stiffness."""
     import skfem
     from skfem.helpers import ddot, dot, grad
 
     t0 = time.perf_counter()
     mesh = skfem.MeshTet(np.asarray(points).T, np.asarray(tets).T)
-    basis = skfem.Basis(mesh, skfem.ElementVector(skfem.ElementTetP1()), intorder=1)
+    elem = {"P1": skfem.ElementTetP1, "P2": skfem.ElementTetP2}[element]()
+    if quadrature is not None:
+        basis = skfem.Basis(mesh, skfem.ElementVector(elem), quadrature=quadrature)
+    else:
+        basis = skfem.Basis(mesh, skfem.ElementVector(elem), intorder=1 if element == "P1" else 2)
     mu = E / (2 * (1 + nu))
     lam = E * nu / ((1 + nu) * (1 - 2 * nu))
     I = np.eye(3)[:, :, None, None]
@@ -56,6 +66,9 @@ def solve_cantilever_skfem(points, tets, fixed_nodes, E, nu, rho, g, *, load_ste
         return ddot(dP, grad(v))
 
     fixed = basis.nodal_dofs[:, np.asarray(fixed_nodes)].ravel()
+    if element == "P2":
+        on = np.isin(mesh.edges, np.asarray(fixed_nodes)).all(axis=0)
+        fixed = np.concatenate([fixed, basis.edge_dofs[:, on].ravel()])
     free = np.setdiff1d(np.arange(basis.N), fixed)
     u = np.zeros(basis.N)
     fg = skfem.asm(weight, basis)
@@ -78,4 +91,6 @@ def solve_cantilever_skfem(points, tets, fixed_nodes, E, nu, rho, g, *, load_ste
         else:
             raise RuntimeError("scikit-fem reference Newton did not converge")
     U = u[basis.nodal_dofs.T]  # (N, 3)
+    if element == "P2":
+        U = np.vstack([U, u[basis.edge_dofs.T]])
     return U, its, time.perf_counter() - t0

@@ -39,7 +39,10 @@ from .integrators import INTEGRATORS, Newmark, integrator, integrator_amplificat
 from .io import element_stress, write_vtu  # noqa: E402
 from .linalg import HAVE_CHOLMOD, Factorization, FactorRegistry, NoGilSolver, Solver, SparseSolver, factorize  # noqa: E402
 from .linearize import Linearization, linearize, load_linearization, marker_matrix, save_linearization  # noqa: E402
-from .mesh import MeshTet, enclosed_volume, load_mesh, locate_points, oriented_cavity_surface  # noqa: E402
+from .mesh import (  # noqa: E402
+    MeshTet, enclosed_volume, load_mesh, locate_points, oriented_cavity_surface, quadratic_mesh,
+)
+from .elements import P1, P2, TetElement  # noqa: E402
 from .modes import lowest_modes, modal_damping_ratios  # noqa: E402
 from .pod import POD, pod, pod_from_file, streaming_svd  # noqa: E402
 from .robot import Actuator, Marker, Robot, load_robot  # noqa: E402
@@ -69,7 +72,7 @@ __all__ = [
     "SoftjaxError",
     # model
     "Actuator", "Marker", "Robot", "load_robot", "MeshTet", "load_mesh", "enclosed_volume", "locate_points",
-    "oriented_cavity_surface", "FEModel", "Material", "lame", "neo_hookean_density", "element_stress", "write_vtu",
+    "oriented_cavity_surface", "quadratic_mesh", "TetElement", "P1", "P2", "FEModel", "Material", "lame", "neo_hookean_density", "element_stress", "write_vtu",
     # sparse linear algebra
     "HAVE_CHOLMOD", "Solver", "SparseSolver", "NoGilSolver", "Factorization", "FactorRegistry", "factorize",
     # statics

@@ -1,4 +1,4 @@
-"""Neo-Hookean P1 tetrahedral FEM in JAX: energies, forces, stiffness, mass, cavity volumes.
+"""Neo-Hookean tetrahedral FEM (P1 or P2 elements) in JAX: energies, forces, stiffness, mass, cavity volumes.
 
 Paper eq. (1)-(2): M v' = P - F(q) + H(q)^T z. Here everything derives from one total potential
 on the free displacements u (node-major DOFs, fixed DOFs eliminated):
@@ -6,7 +6,8 @@ on the free displacements u (node-major DOFs, fixed DOFs eliminated):
     Pi(u) = sum_e V_e Psi(F_e)  -  f_g . u  -  sum_c z_c V_c(X + u)
 
 with Psi = mu/2 (I1 - 3) - mu ln J + lam/2 (ln J)^2 (compressible neo-Hookean), f_g the consistent
-gravity load, V_c the enclosed volume of cavity c. Hence F(q) - P - H^T z = grad Pi (``jax.grad``),
+gravity load, V_c the enclosed volume of cavity c. The element (P1 4-node or P2 10-node tetrahedra, with their
+quadrature rules) is a :class:`~softjax.elements.TetElement` strategy; integrals are sums over quadrature points. Hence F(q) - P - H^T z = grad Pi (``jax.grad``),
 H = dV/dq (``jax.jacrev``), K = Hess Pi (autodiff element Hessians, including the pressure-load
 stiffness -z_c d^2V_c/dq^2) assembled into a CSR pattern computed once.
 """
@@ -22,8 +23,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._typing import Pressures, Vector
+from .elements import TetElement, element as as_element, triangle_rule
 from .errors import MeshError
-from .mesh import MeshTet, load_mesh, locate_points, oriented_cavity_surface
+from .mesh import MeshTet, load_mesh, locate_points, oriented_cavity_surface, quadratic_mesh
 from .robot import tip_marker
 
 __all__ = ["Material", "lame", "neo_hookean_density", "FEModel"]
@@ -54,11 +56,14 @@ def neo_hookean_density(F, mu, lam):
     return jnp.where(ok, psi, jnp.inf)
 
 
-def _tet_energy(xe, dm_inv, vol, mu, lam):
-    """Energy of one tet; xe is the flat (12,) vector of its deformed node positions."""
-    x = xe.reshape(4, 3)
-    ds = (x[1:] - x[0]).T
-    return vol * neo_hookean_density(ds @ dm_inv, mu, lam)
+def _element_energy(xe, grads, wdet, mu, lam):
+    """Energy of one element: sum_q w_q |J_q| Psi(F_q), F_q = sum_a x_a (x) dN_a/dX (q); xe is flat (3 nodes,).
+
+    Positions are taken relative to the first node (sum_a dN_a/dX = 0), which keeps F accurate to round-off."""
+    x = xe.reshape(-1, 3)
+    x = x - x[0]
+    F = jnp.einsum("ai,qaj->qij", x, grads)
+    return jnp.dot(wdet, jax.vmap(neo_hookean_density, in_axes=(0, None, None))(F, mu, lam))
 
 
 def _tri_volume(xt):
@@ -67,8 +72,26 @@ def _tri_volume(xt):
     return jnp.dot(x[0], jnp.cross(x[1], x[2])) / 6.0
 
 
-_tet_hessian = jax.vmap(jax.hessian(_tet_energy), in_axes=(0, 0, 0, None, None))
-_tri_hessian = jax.vmap(jax.hessian(_tri_volume))
+def _surface_volume_function(elem):
+    """Volume contribution (1/3) int x . n dA of one oriented surface triangle of ``elem`` (divergence theorem)."""
+    if elem.order == 1:
+        return _tri_volume
+    lam, w = triangle_rule(elem.surface_degree)
+    N = jnp.asarray(elem.surface_shape(lam))  # (Q, 6)
+    dN = jnp.asarray(elem.surface_shape_grad(lam))  # (Q, 6, 2)
+    wq = jnp.asarray(w / 6.0)  # reference area 1/2 times the 1/3 of the divergence theorem
+
+    def volume(xt):
+        x = xt.reshape(-1, 3)
+        xq = N @ x
+        a = jnp.einsum("qa,ai->qi", dN[:, :, 0], x)
+        b = jnp.einsum("qa,ai->qi", dN[:, :, 1], x)
+        return jnp.dot(wq, jnp.einsum("qi,qi->q", xq, jnp.cross(a, b)))
+
+    return volume
+
+
+_tet_hessian = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, None, None))
 
 
 def _project_psd(h):
@@ -83,8 +106,8 @@ class SparsityPattern:
     n: int
     indptr: np.ndarray
     indices: np.ndarray
-    tet_scatter: np.ndarray  # (E*144,) position in data, or nnz for dropped (fixed) entries
-    tri_scatter: np.ndarray  # (T*81,)
+    tet_scatter: np.ndarray  # (E*(3 nodes)^2,) position in data, or nnz for dropped (fixed) entries
+    tri_scatter: np.ndarray  # (T*(3 surface nodes)^2,)
 
     @property
     def nnz(self) -> int:
@@ -137,6 +160,9 @@ class FEModel:
 
     Build with :meth:`from_robot` or directly from a :class:`~softjax.mesh.MeshTet`. DOFs follow the
     contract: node-major over all nodes, ``free_dofs`` ascending, matrices restricted to free DOFs.
+    ``element="P2"`` (or a :class:`~softjax.elements.TetElement`) uses 10-node tetrahedra: a linear mesh gets
+    a node at each edge midpoint (:func:`~softjax.mesh.quadratic_mesh`; nodes: the vertex nodes, then the edge
+    nodes), a mesh read from ``tetra10`` cells is used as it is. ``self.mesh`` is the mesh actually used.
     All functions take ``(u, material, z, g)``: free displacements (n,), :class:`Material`,
     cavity pressures (m,) in Pa, gravity vector (3,) in m/s^2.
     """
@@ -151,7 +177,15 @@ class FEModel:
         mass: str = "consistent",
         cavity_gains=None,
         robot=None,
+        element: str | TetElement = "P1",
     ):
+        elem = as_element(element)
+        if elem.order == 2 and mesh.order == 1:
+            mesh = quadratic_mesh(mesh)
+        elif elem.order == 1 and mesh.order == 2:
+            raise MeshError(f"{mesh.source}: the mesh has 10-node tetrahedra; use element = 'P2' "
+                            "([mesh] element in the robot file)")
+        self.element = elem
         self.mesh = mesh
         self.robot = robot  # the Robot it was built from (material, gravity, damping), or None
         # compiled programs built on this model by other stages (e.g. the equilibrium solver), keyed by their
@@ -173,11 +207,16 @@ class FEModel:
         self.mass_kind = mass
 
         X = mesh.points
-        tets = mesh.tets
-        Dm = np.transpose(X[tets[:, 1:]] - X[tets[:, :1]], (0, 2, 1))
-        self.rest_volumes = np.linalg.det(Dm) / 6.0
-        self.dm_inv = np.linalg.inv(Dm)
-        tet_dofs = (3 * tets[:, :, None] + np.arange(3)[None, None, :]).reshape(-1, 12)
+        tets = mesh.element_nodes  # (E, nodes per element)
+        nen = elem.nodes
+        X_e = X[tets]
+        corners = mesh.tets
+        Dm = np.transpose(X[corners[:, 1:]] - X[corners[:, :1]], (0, 2, 1))
+        self.dm_inv = np.linalg.inv(Dm)  # of the vertex tet (P1: the element's own reference map)
+        # per element and quadrature point: dN/dX and w |J| (m^3)
+        self.shape_gradients, self.quadrature_weights, _ = elem.geometry(X_e)
+        self.rest_volumes = self.quadrature_weights.sum(axis=1)
+        tet_dofs = (3 * tets[:, :, None] + np.arange(3)[None, None, :]).reshape(-1, 3 * nen)
         tet_free = dof_map[tet_dofs]
 
         # cavities (normals computed, never trusted from the file)
@@ -197,27 +236,36 @@ class FEModel:
             raise ValueError(f"cavity_gains must be {self.m} positive numbers, got {cavity_gains!r}")
         self.cavity_gains = gains
         tri = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+        tri = mesh.surface_nodes(tri)  # P2: (T, 6) with the edge nodes
         self._tri_owner = np.concatenate(owner) if owner else np.zeros(0, np.int64)
-        tri_dofs = (3 * tri[:, :, None] + np.arange(3)[None, None, :]).reshape(-1, 9)
-        tri_free = dof_map[tri_dofs] if len(tri) else np.zeros((0, 9), np.int64)
+        ns = 3 * elem.surface_nodes
+        tri_dofs = (3 * tri[:, :, None] + np.arange(3)[None, None, :]).reshape(-1, ns)
+        tri_free = dof_map[tri_dofs] if len(tri) else np.zeros((0, ns), np.int64)
         self.pattern = _build_pattern(self.n, tet_free, tri_free)
 
-        # markers: barycentric interpolation in the containing tet
+        # markers: shape-function interpolation in the containing element (P1: barycentric weights)
         self.marker_names = list((markers or {}).keys())
         if markers:
             pos = np.array([markers[k] for k in self.marker_names], dtype=np.float64)
-            self.marker_tets, self.marker_weights = locate_points(mesh, pos, self.marker_names)
+            self.marker_tets, bary = locate_points(mesh, pos, self.marker_names)
+            self.marker_weights = np.array([elem.interpolation_weights(X_e[e], b)
+                                            for e, b in zip(self.marker_tets, bary)]).reshape(-1, nen)
         else:
             self.marker_tets = np.zeros(0, np.int64)
-            self.marker_weights = np.zeros((0, 4))
-        self.marker_rest = (
-            np.einsum("kj,kjd->kd", self.marker_weights, X[tets[self.marker_tets]]) if markers else np.zeros((0, 3))
-        )
+            self.marker_weights = np.zeros((0, nen))
+        self.marker_nodes = tets[self.marker_tets]  # (markers, nodes per element)
+        self.marker_rest = np.einsum("kj,kjd->kd", self.marker_weights, X[self.marker_nodes])
 
-        # nodal volume shares (consistent gravity load of P1 elements: V_e/4 per node)
+        # nodal volume shares int N_a dV (consistent body load; P1: V_e/4 per node, P2: negative at the vertices)
         share = np.zeros(N)
-        np.add.at(share, tets.ravel(), np.repeat(self.rest_volumes / 4.0, 4))
+        np.add.at(share, tets.ravel(), elem.load_shares(X_e).ravel())
         self._node_volume = share
+        blocks = elem.mass_blocks(X_e)  # (E, nodes, nodes) int N_a N_b dV
+        if mass == "lumped":  # HRZ: the consistent diagonal scaled to the element mass (P1: row sums, V_e/4)
+            d = np.einsum("eaa->ea", blocks)
+            d = d * (blocks.sum(axis=(1, 2)) / d.sum(axis=1))[:, None]
+            blocks = d[:, :, None] * np.eye(nen)[None]
+        self._mass_blocks = blocks
 
         self._build_jax(X, tets, tri, tet_dofs, tri_dofs)
 
@@ -232,6 +280,11 @@ class FEModel:
         """Model of a :class:`~softjax.robot.Robot`: loads the mesh, clamps ``fixed``, adds cavities and markers."""
         if mesh is None:
             mesh = load_mesh(robot.mesh_file, robot.mesh_units)
+        if robot.element == "P2":
+            mesh = quadratic_mesh(mesh)  # a 10-node mesh is kept as it is
+        elif mesh.order == 2:
+            raise MeshError(f"{mesh.source}: the mesh has 10-node tetrahedra but {robot.path or 'the robot'} asks "
+                            "for [mesh] element = 'P1'; set element = 'P2'")
         if robot.fixed is not None:
             fixed = mesh.group_nodes(robot.fixed)
         else:
@@ -250,6 +303,7 @@ class FEModel:
             mass=robot.mass,
             cavity_gains=[a.pressure_gain for a in robot.actuators],
             robot=robot,
+            element=robot.element,
         )
         return model
 
@@ -259,8 +313,8 @@ class FEModel:
         free = jnp.asarray(self.free_dofs)
         tet_dofs_j = jnp.asarray(tet_dofs)
         tri_dofs_j = jnp.asarray(tri_dofs)
-        dm_inv = jnp.asarray(self.dm_inv)
-        vol = jnp.asarray(self.rest_volumes)
+        grads = jnp.asarray(self.shape_gradients)
+        wdet = jnp.asarray(self.quadrature_weights)
         owner = jnp.asarray(self._tri_owner)
         gains = jnp.asarray(self.cavity_gains)
         node_vol = jnp.asarray(self._node_volume)
@@ -269,10 +323,11 @@ class FEModel:
         nnz = self.pattern.nnz
         has_tri = tri.shape[0] > 0
         free_np = self.free_dofs
-
-        m4c = (np.ones((4, 4)) + np.eye(4)) / 20.0
-        m4l = np.eye(4) / 4.0
-        m_local = jnp.asarray(np.kron(m4c if self.mass_kind == "consistent" else m4l, np.eye(3)))
+        n_el, nen = tets.shape
+        mass_blocks = jnp.asarray(self._mass_blocks)
+        eye3 = jnp.eye(3)
+        tri_volume = _surface_volume_function(self.element)
+        tri_hessian = jax.vmap(jax.hessian(tri_volume))
 
         def positions_flat(u):
             return X_full.at[free].add(u)
@@ -280,7 +335,7 @@ class FEModel:
         def internal_energy(u, material):
             mu, lam = lame(material.young_modulus, material.poisson_ratio)
             xe = positions_flat(u)[tet_dofs_j]
-            return jnp.sum(jax.vmap(_tet_energy, in_axes=(0, 0, 0, None, None))(xe, dm_inv, vol, mu, lam))
+            return jnp.sum(jax.vmap(_element_energy, in_axes=(0, 0, 0, None, None))(xe, grads, wdet, mu, lam))
 
         def gravity_force(material, g):
             f = (material.density * node_vol[:, None] * jnp.asarray(g)[None, :]).reshape(-1)
@@ -290,7 +345,7 @@ class FEModel:
             if not has_tri:
                 return jnp.zeros((0,))
             xt = positions_flat(u)[tri_dofs_j]
-            v = jax.vmap(_tri_volume)(xt)
+            v = jax.vmap(tri_volume)(xt)
             return jax.ops.segment_sum(v, owner, num_segments=m)
 
         def energy(u, material, z, g):
@@ -299,22 +354,25 @@ class FEModel:
                 e = e - jnp.dot(gains * jnp.asarray(z), cavity_volumes(u))
             return e
 
+        def deformation_gradients(u):
+            x = positions_flat(u)[tet_dofs_j].reshape(n_el, nen, 3)
+            x = x - x[:, :1]
+            return jnp.einsum("eai,eqaj->eqij", x, grads)
+
         def element_jacobians(u):
-            x = positions_flat(u)[tet_dofs_j].reshape(-1, 4, 3)
-            ds = jnp.swapaxes(x[:, 1:] - x[:, :1], 1, 2)
-            return jnp.linalg.det(ds @ dm_inv)
+            return jnp.linalg.det(deformation_gradients(u)).reshape(-1)
 
         def _hess_values(u, material, z, project):
             mu, lam = lame(material.young_modulus, material.poisson_ratio)
             xe = positions_flat(u)[tet_dofs_j]
-            he = _tet_hessian(xe, dm_inv, vol, mu, lam)
+            he = _tet_hessian(xe, grads, wdet, mu, lam)
             if project:
                 he = _project_psd(he)
             vals = [he.reshape(-1)]
             idx = [tet_scatter]
             if has_tri:
                 xt = positions_flat(u)[tri_dofs_j]
-                ht = -(gains * jnp.asarray(z))[owner][:, None, None] * _tri_hessian(xt)
+                ht = -(gains * jnp.asarray(z))[owner][:, None, None] * tri_hessian(xt)
                 if project:
                     ht = _project_psd(ht)
                 vals.append(ht.reshape(-1))
@@ -329,7 +387,7 @@ class FEModel:
             return _hess_values(u, material, z, True)
 
         def mass_values(density):
-            vals = density * vol[:, None, None] * m_local[None]
+            vals = density * jnp.einsum("eab,ij->eaibj", mass_blocks, eye3)
             data = jax.ops.segment_sum(vals.reshape(-1), tet_scatter, num_segments=nnz + 1)
             return data[:nnz]
 
@@ -341,7 +399,7 @@ class FEModel:
                 return jnp.zeros((0, n))
             return gains[:, None] * jax.jacrev(cavity_volumes)(u)
 
-        mt = jnp.asarray(tets[self.marker_tets]) if len(self.marker_tets) else jnp.zeros((0, 4), jnp.int64)
+        mt = jnp.asarray(self.marker_nodes) if len(self.marker_tets) else jnp.zeros((0, nen), jnp.int64)
         mw = jnp.asarray(self.marker_weights)
 
         def marker_positions(u):
@@ -363,7 +421,8 @@ class FEModel:
         self.tangent_values = jax.jit(tangent_values)
         self.projected_tangent_values = jax.jit(projected_tangent_values)
         self.mass_values = jax.jit(mass_values)
-        self.element_jacobians = jax.jit(element_jacobians)
+        self.element_jacobians = jax.jit(element_jacobians)  # det F at every quadrature point, (E Q,)
+        self.deformation_gradients = jax.jit(deformation_gradients)  # (E, Q, 3, 3)
         self.marker_positions = jax.jit(marker_positions)
         self.full_displacement = jax.jit(full_displacement)
         self._free_np = free_np
@@ -390,12 +449,14 @@ class FEModel:
         return np.asarray(self.positions_flat(jnp.asarray(u))).reshape(-1, 3)
 
     def total_mass(self, density) -> float:
+        """Mass in kg of the body at ``density`` (kg/m^3)."""
         return float(density * self.rest_volumes.sum())
 
     def summary(self) -> dict:
         return {
             "nodes": self.mesh.n_nodes,
             "tets": self.mesh.n_tets,
+            "element": self.element.name,
             "free_dofs": self.n,
             "actuators": self.m,
             "markers": len(self.marker_names),

@@ -3,6 +3,7 @@ volume change, tip displacement. Used by the calibration (scripts/calibrate_arm.
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["section_rotations", "max_principal_stretch", "cavity_volume_change", "state_summary"]
@@ -34,13 +35,8 @@ def section_rotations(model, u, planes=ARM_SEGMENT_PLANES, *, slab: float = 2e-3
 
 
 def max_principal_stretch(model, u) -> float:
-    """Largest principal stretch sqrt(eig(F^T F)) over all elements (P1: one F per tet)."""
-    X = np.asarray(model.mesh.points)
-    x = np.asarray(model.deformed_points(u))
-    t = np.asarray(model.mesh.tets)
-    Dm = np.transpose(X[t[:, 1:]] - X[t[:, :1]], (0, 2, 1))
-    Ds = np.transpose(x[t[:, 1:]] - x[t[:, :1]], (0, 2, 1))
-    F = Ds @ np.linalg.inv(Dm)
+    """Largest principal stretch sqrt(eig(F^T F)) over all elements and quadrature points."""
+    F = np.asarray(model.deformation_gradients(jnp.asarray(u))).reshape(-1, 3, 3)
     return float(np.sqrt(np.linalg.eigvalsh(np.swapaxes(F, 1, 2) @ F).max()))
 
 

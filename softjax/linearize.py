@@ -46,6 +46,9 @@ class Linearization:
     actuator_names: list
     marker_names: list
     markers_q0: Float[np.ndarray, "p"] | None = None  # marker positions at q0 in m, marker-major
+    element: str = "P1"  # "P1" or "P2": nodes 0..vertex_nodes-1 are the vertices, the rest (P2) edge nodes
+    vertex_nodes: int | None = None
+    cells: Int[np.ndarray, "E nodes"] | None = None  # element connectivity (P2: VTK tetra10 order)
     # cache of static_gain(); not an __init__ argument, so dataclasses.replace (new K, H or C) starts without it
     _static_gain: np.ndarray | None = dataclasses.field(default=None, init=False, repr=False, compare=False)
 
@@ -104,12 +107,11 @@ class Linearization:
 
 
 def marker_matrix(model: FEModel) -> sp.csr_matrix:
-    """Phi (p x n): marker displacements = Phi @ d (barycentric, free DOFs only)."""
+    """Phi (p x n): marker displacements = Phi @ d (shape-function weights, free DOFs only)."""
     rows, cols, vals = [], [], []
-    tets = model.mesh.tets
-    for k, (e, w) in enumerate(zip(model.marker_tets, model.marker_weights)):
-        for a in range(4):
-            node = tets[e, a]
+    for k, (nodes, w) in enumerate(zip(model.marker_nodes, model.marker_weights)):
+        for a in range(len(nodes)):
+            node = nodes[a]
             for c in range(3):
                 j = model.dof_map[3 * node + c]
                 if j >= 0 and w[a] != 0.0:
@@ -153,6 +155,8 @@ def linearize(
         alpha=float(alpha), beta=float(beta),
         actuator_names=list(model.cavity_names), marker_names=list(model.marker_names),
         markers_q0=np.asarray(model.marker_positions(u0)).reshape(-1),
+        element=model.element.name, vertex_nodes=int(model.mesh.tets.max()) + 1,
+        cells=np.asarray(model.mesh.element_nodes, dtype=np.int64),
     )
     return lin
 
@@ -167,7 +171,11 @@ def save_linearization(lin: Linearization, path) -> None:
         "actuator_names": np.array(lin.actuator_names, dtype=object if path.suffix == ".mat" else str),
         "marker_names": np.array(lin.marker_names, dtype=object if path.suffix == ".mat" else str),
         "markers_q0": lin.markers_q0 if lin.markers_q0 is not None else np.zeros(0),
+        "element": str(lin.element),
+        "vertex_nodes": int(lin.vertex_nodes if lin.vertex_nodes is not None else lin.rest.shape[0]),
     }
+    if lin.cells is not None:
+        common["cells"] = np.asarray(lin.cells, dtype=np.int64)
     if path.suffix == ".mat":
         d = dict(common)
         for k in _SPARSE_KEYS:
@@ -227,4 +235,10 @@ def load_linearization(path) -> Linearization:
     )
     mq = np.asarray(d.get("markers_q0", np.zeros(0)), dtype=np.float64).ravel()
     lin.markers_q0 = mq if mq.size else None
+    if "element" in d:
+        lin.element = _names(d["element"])[0]
+    if "vertex_nodes" in d:
+        lin.vertex_nodes = int(np.asarray(d["vertex_nodes"]).ravel()[0])
+    if "cells" in d:
+        lin.cells = np.asarray(d["cells"], dtype=np.int64)
     return lin

@@ -7,10 +7,12 @@ indices and locations of the problem; nothing is silently repaired.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import numpy as np
 
+from .elements import P2, tet_rule
 from .errors import MeshError
 
 __all__ = [
@@ -20,17 +22,25 @@ __all__ = [
     "oriented_cavity_surface",
     "enclosed_volume",
     "locate_points",
+    "quadratic_mesh",
 ]
+
+# local edges of a tet / triangle in VTK order (meshio's tetra10 / triangle6): edge node k sits on edge k
+_TET_EDGES = np.array([[0, 1], [1, 2], [2, 0], [0, 3], [1, 3], [2, 3]])
+_TRI_EDGES = np.array([[0, 1], [1, 2], [2, 0]])
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class MeshTet:
-    """Linear tetrahedral mesh (P1) with named groups.
+    """Tetrahedral mesh with named groups, linear (4-node) or quadratic (10-node).
 
-    points:    (N, 3) node coordinates in m
-    tets:      (E, 4) node indices, positively oriented (det[x1-x0, x2-x0, x3-x0] > 0)
-    triangles: name -> (T, 3) node indices of 2D physical groups (orientation as in the file)
+    points:    (N, 3) node coordinates in m; for a quadratic mesh the vertex nodes first, then the edge nodes
+    tets:      (E, 4) vertex node indices, positively oriented (det[x1-x0, x2-x0, x3-x0] > 0)
+    triangles: name -> (T, 3) vertex node indices of 2D physical groups (orientation as in the file)
     tet_groups: name -> indices into ``tets`` of 3D physical groups
+    tets10:    (E, 10) quadratic connectivity in VTK order (vertices, then the nodes on edges (0,1), (1,2), (2,0),
+               (0,3), (1,3), (2,3)), or None for a linear mesh. Build it from a linear mesh with
+               :func:`quadratic_mesh` (straight edges) or read ``tetra10`` cells with :func:`load_mesh`.
     """
 
     points: np.ndarray
@@ -38,6 +48,44 @@ class MeshTet:
     triangles: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     tet_groups: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     source: str = "<memory>"
+    tets10: np.ndarray | None = None
+
+    @property
+    def order(self) -> int:
+        """1 for 4-node, 2 for 10-node tetrahedra."""
+        return 1 if self.tets10 is None else 2
+
+    @property
+    def element_nodes(self) -> np.ndarray:
+        """(E, 4) or (E, 10) connectivity of the elements."""
+        return self.tets if self.tets10 is None else self.tets10
+
+    @functools.cached_property
+    def _edge_table(self):
+        n = np.int64(self.points.shape[0])
+        a = self.tets[:, _TET_EDGES[:, 0]].ravel()
+        b = self.tets[:, _TET_EDGES[:, 1]].ravel()
+        keys = np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b)
+        keys, first = np.unique(keys, return_index=True)
+        return keys, self.tets10[:, 4:].ravel()[first]
+
+    def edge_nodes(self, a, b) -> np.ndarray:
+        """Edge node of each vertex pair (a[i], b[i]) of a quadratic mesh (MeshError if a pair is no edge)."""
+        keys, nodes = self._edge_table
+        a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
+        k = np.minimum(a, b) * np.int64(self.points.shape[0]) + np.maximum(a, b)
+        pos = np.minimum(np.searchsorted(keys, k), len(keys) - 1)
+        if np.any(keys[pos] != k):
+            raise MeshError(f"{self.source}: a surface triangle has an edge that no tetrahedron has")
+        return nodes[pos]
+
+    def surface_nodes(self, tri: np.ndarray) -> np.ndarray:
+        """(T, 3) vertex triangles -> their element nodes: themselves (linear) or (T, 6) with the edge nodes."""
+        tri = np.asarray(tri, np.int64)
+        if self.tets10 is None or len(tri) == 0:
+            return tri if self.tets10 is None else np.zeros((0, 6), np.int64)
+        mids = [self.edge_nodes(tri[:, i], tri[:, j]) for i, j in _TRI_EDGES]
+        return np.column_stack([tri] + mids)
 
     @property
     def n_nodes(self) -> int:
@@ -58,9 +106,9 @@ class MeshTet:
     def group_nodes(self, name: str) -> np.ndarray:
         """Sorted unique node indices of a named group (triangles or tets)."""
         if name in self.triangles:
-            return np.unique(self.triangles[name])
+            return np.unique(self.surface_nodes(self.triangles[name]))
         if name in self.tet_groups:
-            return np.unique(self.tets[self.tet_groups[name]])
+            return np.unique(self.element_nodes[self.tet_groups[name]])
         raise MeshError(
             f"{self.source}: group {name!r} not found; available groups: {', '.join(self.groups) or 'none'}"
         )
@@ -147,9 +195,11 @@ def _validate(mesh: MeshTet, volume_rtol: float) -> None:
             f"{src}: {len(nm)} non-manifold faces shared by more than two tets, first at "
             f"{_fmt_points(pts[faces[nm]].mean(axis=1))}"
         )
+    if mesh.tets10 is not None:
+        _validate_quadratic(mesh)
     # isolated nodes
     used = np.zeros(pts.shape[0], bool)
-    used[tets.ravel()] = True
+    used[mesh.element_nodes.ravel()] = True
     iso = np.where(~used)[0]
     if len(iso):
         raise MeshError(
@@ -162,6 +212,53 @@ def _validate(mesh: MeshTet, volume_rtol: float) -> None:
         _, c = np.unique(key, axis=0, return_counts=True)
         if np.any(c > 1):
             raise MeshError(f"{src}: group {name!r} has {int(np.sum(c > 1))} duplicated triangles")
+
+
+def _validate_quadratic(mesh: MeshTet) -> None:
+    """10-node tets: connectivity consistent with the vertex tets, one node per edge, det J > 0 at quadrature points."""
+    src, pts, t10 = mesh.source, mesh.points, mesh.tets10
+    if t10.ndim != 2 or t10.shape != (mesh.tets.shape[0], 10) or np.any(t10[:, :4] != mesh.tets):
+        raise MeshError(f"{src}: 10-node connectivity {t10.shape} does not match the {mesh.tets.shape[0]} vertex tets")
+    if t10.min() < 0 or t10.max() >= pts.shape[0]:
+        raise MeshError(f"{src}: 10-node tet indices out of range [0, {pts.shape[0]})")
+    if np.intersect1d(np.unique(t10[:, :4]), np.unique(t10[:, 4:])).size:
+        raise MeshError(f"{src}: some nodes are both a tet vertex and an edge node")
+    n = np.int64(pts.shape[0])
+    a, b = mesh.tets[:, _TET_EDGES[:, 0]].ravel(), mesh.tets[:, _TET_EDGES[:, 1]].ravel()
+    pair = np.unique(np.column_stack([np.minimum(a, b) * n + np.maximum(a, b), t10[:, 4:].ravel()]), axis=0)
+    if len(np.unique(pair[:, 0])) != len(pair) or len(np.unique(pair[:, 1])) != len(pair):
+        raise MeshError(f"{src}: the 10-node tets are not conforming: an edge has two different edge nodes, "
+                        "or one edge node sits on two edges")
+    for degree in sorted({P2.energy_degree, P2.mass_degree}):
+        lam, _ = tet_rule(degree)
+        dN = P2.shape_grad(lam)
+        det = np.linalg.det(np.einsum("eai,qaj->eqij", pts[t10], dN))
+        bad = np.where(~(det.min(axis=1) > 0))[0]
+        if len(bad):
+            c = pts[mesh.tets[bad]].mean(axis=1)
+            raise MeshError(
+                f"{src}: {len(bad)} curved 10-node tets have a non-positive Jacobian at a quadrature point (degree "
+                f"{degree} rule), first indices {bad[:5].tolist()} at {_fmt_points(c)}; the edge nodes are too far "
+                "off the edge midpoints"
+            )
+
+
+def quadratic_mesh(mesh: MeshTet) -> MeshTet:
+    """The 10-node (P2) mesh of a linear mesh with straight edges: a node at each edge midpoint.
+
+    Node order: the vertex nodes as in ``mesh`` (unchanged indices), then one node per unique edge, in the order
+    of the sorted vertex pairs. Groups are unchanged (triangles keep their vertices; their edge nodes follow).
+    """
+    if mesh.tets10 is not None:
+        return mesh
+    n = np.int64(mesh.n_nodes)
+    a, b = mesh.tets[:, _TET_EDGES[:, 0]], mesh.tets[:, _TET_EDGES[:, 1]]
+    keys = np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b)
+    ukeys, inv = np.unique(keys.ravel(), return_inverse=True)
+    lo, hi = ukeys // n, ukeys % n
+    points = np.vstack([mesh.points, 0.5 * (mesh.points[lo] + mesh.points[hi])])
+    tets10 = np.hstack([mesh.tets, n + inv.reshape(-1, 6)])
+    return MeshTet(points, mesh.tets, dict(mesh.triangles), dict(mesh.tet_groups), mesh.source, tets10)
 
 
 def _read_meshio(path: Path):
@@ -182,8 +279,9 @@ def _read_meshio(path: Path):
 def load_mesh(path: str | Path, units: str = "m", *, validate: bool = True) -> MeshTet:
     """Load a tetrahedral mesh with named groups from any meshio format and convert to metres.
 
-    Groups come from ``cell_sets`` (gmsh physical names, VTU/XDMF cell sets). Quadratic
-    tets are rejected (only linear P1 tetrahedra are supported).
+    Groups come from ``cell_sets`` (gmsh physical names, VTU/XDMF cell sets). ``tetra10`` cells (with
+    ``triangle6`` or ``triangle`` groups) give a quadratic mesh: nodes renumbered to the vertex nodes first (in
+    file order), then the edge nodes (in file order). A file must hold one kind of tetrahedron.
     """
     path = Path(path)
     scale = {"m": 1.0, "mm": 1e-3}.get(units)
@@ -195,14 +293,20 @@ def load_mesh(path: str | Path, units: str = "m", *, validate: bool = True) -> M
         raise MeshError(f"{path}: 2D points; a 3D tetrahedral mesh is required")
     points = points[:, :3] * scale
 
+    kinds = {b.type for b in m.cells if b.type.startswith("tetra")}
+    if kinds - {"tetra", "tetra10"}:
+        raise MeshError(f"{path}: {', '.join(sorted(kinds - {'tetra', 'tetra10'}))} cells found; only 4-node "
+                        "(tetra) and 10-node (tetra10) tetrahedra are supported")
+    if len(kinds) > 1:
+        raise MeshError(f"{path}: the file mixes 4-node and 10-node tetrahedra; use one kind")
+    tet_type = kinds.pop() if kinds else "tetra"
+    tri_types = ("triangle", "triangle6")
     tet_blocks, tet_offsets, off = [], {}, 0
     for bi, block in enumerate(m.cells):
-        if block.type == "tetra":
+        if block.type == tet_type:
             tet_offsets[bi] = off
             tet_blocks.append(np.asarray(block.data, dtype=np.int64))
             off += len(block.data)
-        elif block.type.startswith("tetra"):
-            raise MeshError(f"{path}: {block.type} cells found; only linear 4-node tetrahedra are supported")
     if not tet_blocks:
         types = sorted({b.type for b in m.cells})
         raise MeshError(f"{path}: no tetrahedra in the file (cell types: {', '.join(types) or 'none'})")
@@ -218,9 +322,9 @@ def load_mesh(path: str | Path, units: str = "m", *, validate: bool = True) -> M
                 continue
             block = m.cells[bi]
             idx = np.asarray(idx, dtype=np.int64)
-            if block.type == "triangle":
-                triangles.setdefault(name, []).append(np.asarray(block.data, dtype=np.int64)[idx])
-            elif block.type == "tetra":
+            if block.type in tri_types:
+                triangles.setdefault(name, []).append(np.asarray(block.data, dtype=np.int64)[idx][:, :3])
+            elif block.type == tet_type:
                 tet_groups.setdefault(name, []).append(idx + tet_offsets[bi])
     # gmsh files: physical tags in cell_data + names in field_data (meshio does not always build cell_sets)
     phys = (m.cell_data or {}).get("gmsh:physical")
@@ -232,14 +336,27 @@ def load_mesh(path: str | Path, units: str = "m", *, validate: bool = True) -> M
                 sel = np.where(np.asarray(phys[bi]) == tag)[0]
                 if not len(sel):
                     continue
-                if block.type == "triangle" and dim == 2:
-                    triangles.setdefault(name, []).append(np.asarray(block.data, dtype=np.int64)[sel])
-                elif block.type == "tetra" and dim == 3:
+                if block.type in tri_types and dim == 2:
+                    triangles.setdefault(name, []).append(np.asarray(block.data, dtype=np.int64)[sel][:, :3])
+                elif block.type == tet_type and dim == 3:
                     tet_groups.setdefault(name, []).append(sel + tet_offsets[bi])
     triangles = {k: np.concatenate(v) for k, v in triangles.items()}
     tet_groups = {k: np.concatenate(v) for k, v in tet_groups.items()}
 
-    mesh = MeshTet(points=points, tets=tets, triangles=triangles, tet_groups=tet_groups, source=str(path))
+    tets10 = None
+    if tet_type == "tetra10":  # renumber: vertex nodes first (file order), then edge nodes (file order)
+        corner = np.zeros(len(points), bool)
+        corner[tets[:, :4].ravel()] = True
+        used = np.zeros(len(points), bool)
+        used[tets.ravel()] = True
+        order = np.concatenate([np.where(corner)[0], np.where(used & ~corner)[0], np.where(~used)[0]])
+        new = np.empty(len(points), np.int64)
+        new[order] = np.arange(len(points))
+        points, tets10 = points[order], new[tets]
+        tets = tets10[:, :4].copy()
+        triangles = {k: new[v] for k, v in triangles.items()}
+    mesh = MeshTet(points=points, tets=tets, triangles=triangles, tet_groups=tet_groups, source=str(path),
+                   tets10=tets10)
     if validate:
         mesh.validate()
     return mesh

@@ -52,6 +52,7 @@ class Robot:
     actuators: tuple[Actuator, ...]
     markers: tuple[Marker, ...]
     material_model: str = "neo-hookean"
+    element: str = "P1"  # "P1" (4-node) or "P2" (10-node tetrahedra), [mesh] element
 
     @property
     def mesh_scale(self) -> float:
@@ -162,10 +163,7 @@ def robot_from_dict(data: dict, path: Path | None = None) -> Robot:
     if units not in _UNITS:
         raise RobotConfigError(f"{where} [mesh].units must be 'm' or 'mm', got {units!r}")
     element = _get(mesh, "element", f"{where} [mesh]", str, "P1")
-    if element == "P2":  # in the file format (docs/formats.md section 1), not in the solver yet
-        raise RobotConfigError(f"{where} [mesh].element = 'P2' (10-node tetrahedra) is not implemented yet; "
-                               "use 'P1'")
-    if element != "P1":
+    if element not in ("P1", "P2"):
         raise RobotConfigError(f"{where} [mesh].element must be 'P1' or 'P2', got {element!r}")
 
     mat = data.get("material")
@@ -253,4 +251,5 @@ def robot_from_dict(data: dict, path: Path | None = None) -> Robot:
         actuators=tuple(actuators),
         markers=tuple(markers),
         material_model=model,
+        element=element,
     )

@@ -21,12 +21,15 @@ from conftest import MESHES, box_mesh
 MAT = sj.Material(1e5, 0.45, 1070.0)
 
 
-@pytest.fixture(scope="module")
-def small():
-    """Cantilever of 36 free DOFs with 3 synthetic actuators (random H) and a Galerkin ROM on a random basis
-    (r = 6): strong coupling to the neglected states, small enough for dense 2n x 2n checks."""
-    mesh = box_mesh(4, 2, 2, size=(0.06, 0.01, 0.01))
-    model = sj.FEModel(mesh, fixed_nodes=np.nonzero(mesh.points[:, 0] < 1e-9)[0],
+@pytest.fixture(scope="module", params=["P1", "P2"])
+def small(request):
+    """Cantilever of 36 (P1: 3 cubes) or 54 (P2: 1 cube) free DOFs with 3 synthetic actuators (random H) and a
+    Galerkin ROM on a random basis (r = 6): strong coupling to the neglected states, small enough for dense 2n x 2n
+    checks and the full-order LMI."""
+    mesh = box_mesh(4 if request.param == "P1" else 2, 2, 2, size=(0.06, 0.01, 0.01))
+    if request.param == "P2":
+        mesh = sj.quadratic_mesh(mesh)
+    model = sj.FEModel(mesh, fixed_nodes=np.nonzero(mesh.points[:, 0] < 1e-9)[0], element=request.param,
                        markers={"m": (0.03, 0.005, 0.005), "tip": (0.06, 0.005, 0.005)})
     eq = sj.solve_equilibrium(model, MAT, np.zeros(0), np.array([0.0, 0.0, -9.81]))
     lin = sj.linearize(model, eq.u, np.zeros(0), MAT, alpha=0.6, beta=0.006)

@@ -72,12 +72,13 @@ def test_isolated_node_duplicate_and_nonmanifold(tmp_path):
         sj.MeshTet(p2, np.vstack([m.tets, t])).validate()
 
 
-def test_quadratic_tets_rejected(tmp_path):
+def test_malformed_quadratic_tets_rejected(tmp_path):
+    """10-node tets are read (tests/test_p2.py); ones whose edge nodes are other tets' vertices are an error."""
     m = box_mesh(3, 2, 2)
     t10 = np.hstack([m.tets, m.tets, m.tets[:, :2]])
     p = tmp_path / "q.vtu"
     meshio.write(p, meshio.Mesh(m.points, [("tetra10", t10)]))
-    with pytest.raises(sj.MeshError, match="tetra10"):
+    with pytest.raises(sj.MeshError, match="both a tet vertex and an edge node"):
         sj.load_mesh(p)
 
 
@@ -175,8 +176,7 @@ def test_robot_toml_errors(tmp_path):
         sj.load_robot(p)
     p.write_text(text.replace("units = ", "element = 'P2'\nunits = ") if "units = " in text else
                  text.replace("[mesh]\n", "[mesh]\nelement = 'P2'\n"))
-    with pytest.raises(sj.RobotConfigError, match=r"element = 'P2' .* not implemented yet"):
-        sj.load_robot(p)
+    assert sj.load_robot(p).element == "P2" and sj.load_robot(robot_file(tmp_path)).element == "P1"
     p.write_text(text.replace("[mesh]\n", "[mesh]\nelement = 'Q1'\n"))
     with pytest.raises(sj.RobotConfigError, match=r"element must be 'P1' or 'P2'"):
         sj.load_robot(p)
