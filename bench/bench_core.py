@@ -39,8 +39,13 @@ def median_time(fn, repeat):
     return statistics.median(ts)
 
 
-def bench_arm(mesh: str, repeat: int) -> dict:
-    robot = sj.load_robot(ROOT / "meshes" / f"arm_{mesh}.toml")
+def bench_arm(mesh: str, repeat: int, element: str = "P1", pressure_gain: float | None = None) -> dict:
+    import dataclasses
+
+    robot = dataclasses.replace(sj.load_robot(ROOT / "meshes" / f"arm_{mesh}.toml"), element=element)
+    if pressure_gain is not None:
+        robot = dataclasses.replace(robot, actuators=tuple(dataclasses.replace(a, pressure_gain=pressure_gain)
+                                                           for a in robot.actuators))
     t = time.perf_counter()
     model = sj.FEModel.from_robot(robot)
     setup = time.perf_counter() - t
@@ -48,7 +53,7 @@ def bench_arm(mesh: str, repeat: int) -> dict:
     z = jnp.zeros(model.m)
     g = jnp.asarray(robot.gravity)
     u = jnp.zeros(model.n)
-    res = {"mesh": mesh, "nodes": model.mesh.n_nodes, "tets": model.mesh.n_tets, "free_dofs": model.n,
+    res = {"mesh": mesh, "element": element, "nodes": model.mesh.n_nodes, "tets": model.mesh.n_tets, "free_dofs": model.n,
            "nnz": model.pattern.nnz, "model_setup_s": setup}
 
     # compile times (first call) of every kernel used by Newton
@@ -65,10 +70,11 @@ def bench_arm(mesh: str, repeat: int) -> dict:
     t = time.perf_counter()
     u = jnp.asarray(sj.solve_equilibrium(model).u)
     res["first_equilibrium_s"] = time.perf_counter() - t
-    xe = model.positions_flat(u)[jnp.asarray((3 * model.mesh.tets[:, :, None] + np.arange(3)).reshape(-1, 12))]
-    dm_inv, vol = jnp.asarray(model.dm_inv), jnp.asarray(model.rest_volumes)
+    cells = model.mesh.element_nodes
+    xe = model.positions_flat(u)[jnp.asarray((3 * cells[:, :, None] + np.arange(3)).reshape(len(cells), -1))]
+    grads, wdet = jnp.asarray(model.shape_gradients), jnp.asarray(model.quadrature_weights)
     mu, lam = lame(mat.young_modulus, mat.poisson_ratio)
-    hess = jax.jit(lambda x: _tet_hessian(x, dm_inv, vol, mu, lam))
+    hess = jax.jit(lambda x: _tet_hessian(x, grads, wdet, mu, lam))
     hess(xe).block_until_ready()
     res["force_s"] = median_time(lambda: model.residual(u, mat, z, g), repeat)
     res["element_hessians_s"] = median_time(lambda: hess(xe), repeat)

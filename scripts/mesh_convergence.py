@@ -5,8 +5,8 @@ For each case (robot TOML x element) on the nonlinear model, gravity on:
   - tip response: |tip displacement| of the equilibrium with ``--cavity`` at its max_pressure, from the gravity
     equilibrium (m) -- the single-cavity response the shipped calibration is made of
   - the first two natural frequencies of the linearization at the gravity equilibrium (Hz)
-Each case is one JSON in --out (resumable: finished cases are skipped); ``summary`` writes the table
-(docs/mesh_convergence.md's numbers), the Richardson-extrapolated limits and a figure.
+Each case is one JSON in --out (resumable: finished cases are skipped); ``summary`` prints the table
+(docs/mesh_convergence.md's numbers) and writes summary.json and a figure.
 
     python scripts/mesh_convergence.py run --robot meshes/arm_paper.toml --element P2 --out docs/mesh_convergence
     python scripts/mesh_convergence.py summary --out docs/mesh_convergence
@@ -92,44 +92,52 @@ def _value(r, key):
     return r["frequencies_Hz"][int(key[1]) - 1] if key in ("f1", "f2") else r[key]
 
 
-def richardson(h, v):
-    """Limit and observed order from three (h, value) pairs (h ascending or not); None where the data do not fit
-    a monotone power law."""
-    order = np.argsort(h)
-    h, v = np.asarray(h)[order], np.asarray(v)[order]
-    (h1, h2, h3), (v1, v2, v3) = h, v  # h1 finest
-    d21, d32 = v2 - v1, v3 - v2
-    if d21 == 0 or d32 / d21 <= 0:
-        return None, None
-    r = h2 / h1
-    # equal-ratio closed form when r32 ~= r21, else solve for p by bisection
-    r2 = h3 / h2
-
-    def f(p):
-        return d32 / d21 - (r2**p - 1) * r**p / (r**p - 1)
-
-    lo, hi = 0.05, 8.0
-    if f(lo) * f(hi) > 0:
-        return None, None
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if f(lo) * f(mid) > 0 else (lo, mid)
-    p = 0.5 * (lo + hi)
-    return float(v1 - d21 / (r**p - 1)), float(p)
-
-
 def summary(out: Path) -> None:
+    """Table (markdown on stdout and summary.json) and figure of every finished case in ``out``."""
     rows = [json.loads(p.read_text()) for p in sorted(out.glob("*.json")) if p.name != "summary.json"]
-    print(f"{len(rows)} cases")
     table = []
     for r in rows:
-        table.append({"mesh": Path(r["robot"]).stem, "element": r["element"], "dofs": r["free_dofs"],
-                      "tets": r["tets"], **{k: _value(r, k) * s for k, s, _ in QUANTITIES},
+        table.append({"case": r.get("case", Path(r["robot"]).stem), "mesh": Path(r["robot"]).stem,
+                      "element": r["element"], "q": r.get("energy_quadrature_degree", 1 if r["element"] == "P1" else 2), "gain": r["pressure_gain"],
+                      "dofs": r["free_dofs"], "tets": r["tets"],
+                      **{k: _value(r, k) * s for k, s, _ in QUANTITIES},
                       "volume_change": r["cavity_volume_change"], "converged": r["converged"],
                       "seconds": sum(r["seconds"].values())})
+    table.sort(key=lambda t: (t["gain"] != 1.0, t["element"], t["dofs"]))
     (out / "summary.json").write_text(json.dumps(table, indent=1))
+    print("| case | element | free DOFs | tets | tip response (mm) | cavity volume | tip sag (mm) | f1 (Hz) | f2 (Hz) "
+          "| time (s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for t in table:
-        print(t)
+        print(f"| {t['case']} | {t['element']} (q{t['q']}) | {t['dofs']:,} | {t['tets']:,} | {t['tip_response_m']:.2f} "
+              f"| {t['volume_change']:+.0%} | {t['tip_sag_m']:.3f} | {t['f1']:.3f} | {t['f2']:.3f} | {t['seconds']:.0f} |")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover
+        return
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    curved = [t for t in table if t["gain"] == 1.0 and not t["mesh"].startswith("arm_coarse")]
+    faceted = [t for t in table if t["gain"] == 1.0 and t["mesh"].startswith("arm_coarse") and t["q"] in (1, 2)]
+    for ax, (key, label) in zip(axes, [("tip_response_m", "tip response, cavity_1 at 200 kPa (mm)"),
+                                       ("f1", "first frequency (Hz)"), ("tip_sag_m", "tip sag under gravity (mm)")]):
+        for fam, mk in ((curved, "o-"), (faceted, "s--")):
+            for el, c in (("P1", "C0"), ("P2", "C3")):
+                pts = sorted((t["dofs"], t[key]) for t in fam if t["element"] == el)
+                if pts:
+                    x, y = zip(*pts)
+                    name = "curved arm" if fam is curved else "faceted arm_coarse"
+                    ax.plot(x, y, mk, color=c, label=f"{el}, {name}")
+        ax.set_xscale("log")
+        ax.set_xlabel("free DOFs")
+        ax.set_title(label, fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "mesh_convergence.png", dpi=120)
+    print(f"wrote {out / 'mesh_convergence.png'}")
 
 
 def main(argv=None):

@@ -10,8 +10,9 @@ floating point, the attainable floor is ~1e-11 for large deformations; an iterat
 whose Newton step no longer halves the residual is accepted as converged at that floor.
 With no load the rest state is returned.
 
-Tangent solves use CHOLMOD LL^T; when the tangent is indefinite (LL^T fails) or the LU direction
-is not a descent direction, the Newton step is taken with the projected (PSD) element Hessians.
+Tangent solves use CHOLMOD LL^T; when the tangent is indefinite (LL^T fails), an LU direction (up to
+``LU_MAX_DOFS`` free DOFs), and where that is not a descent direction (or the model is larger) the Newton step is
+taken with the projected (PSD) element Hessians.
 
 One implementation serves both entry points: the whole iteration (load stepping, Newton, line search) is a jitted
 JAX program (``lax.while_loop``) whose only host work is the sparse solve (NumPy/CHOLMOD in ``jax.pure_callback``);
@@ -70,6 +71,12 @@ _REASONS = {
 }
 _METHODS = ("cholmod", "superlu", "projected")
 
+#: above this many free DOFs an indefinite tangent goes straight to the projected (PSD) Hessian, factorized by the
+#: Cholesky solver, instead of an LU: SuperLU's fill on 3D meshes of 1e5+ DOF makes one LU minutes long (the P2
+#: curved arm, 175k DOF: one cavity equilibrium spent > 15 min in SuperLU, docs/mesh_convergence.md); the projected
+#: direction always descends, it converges linearly instead of quadratically where the tangent is indefinite.
+LU_MAX_DOFS = 100_000
+
 
 def _solver_key(solver) -> object:
     """Solvers of softjax's own classes with the same method are interchangeable (one compiled program for them);
@@ -99,6 +106,8 @@ def _newton_program(model: FEModel, solver):
             f = solver.factorize(A, positive_definite=True)
             du, code = -f.solve(r), 1 if f.method == "superlu" else 0
         except NotPositiveDefinite:  # indefinite tangent: LU, kept only if it gives a descent direction
+            if n > LU_MAX_DOFS:
+                return zero, np.int32(2)
             du, code = -superlu(A).solve(r), 1
             if not np.dot(du, r) < 0:
                 du, code = zero, 2

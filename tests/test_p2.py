@@ -475,3 +475,38 @@ def test_p2_linearization_export_modes_and_rollouts(cube_p2, tmp_path):
             dn[i] -= h
             fd = (float(loss(RolloutParams(*up))) - float(loss(RolloutParams(*dn)))) / (2 * h)
             assert abs(float(g[i]) - fd) <= 1e-4 * abs(fd), (type(rollout).__name__, name)
+
+
+def test_p2_snapshots_reduction_and_identification(cube_p2, tmp_path):
+    """Snapshots equal the direct rollout, the POD ROM is a valid eq. 12 model, and E is identified from a synthetic
+    recording of the P2 model itself (gaps, noise, rotated frame; truth hidden, start off by 2x)."""
+    import identification as idn
+    import softjax.snapshots as sn
+    from softjax.rollout import LinearRollout
+    from softjax.schedule import PressureSchedule
+
+    robot, model = cube_p2
+    names = robot.actuator_names
+    dt, duration = 0.005, 0.1
+    sched = PressureSchedule.from_dict([0.0, 0.03], {"c": [3e3, 0.0]}, names)
+    path = sn.generate_snapshots(model, [sched], duration=duration, dt=dt, out=tmp_path / "s.h5",
+                                 quantities=("displacement",), progress=False, batch_size=1)
+    ro = LinearRollout(model, dt)
+    p = ro.default_params()
+    ref = np.asarray(ro.states(p, jnp.asarray(sched.sample(np.arange(21) * dt)))["displacement"]).T
+    S = sn.load_snapshots(path, "displacement")
+    assert np.abs(S - ref).max() <= 1e-9 * np.abs(ref).max()
+    grav = sj.solve_equilibrium(model)
+    lin = sj.linearize(model, grav.u)
+    basis = sj.pod(S, max_rank=6).basis[:, :6]
+    rom = sj.reduce_linearization(lin, basis)
+    Kr = basis.T @ lin.K @ basis
+    assert np.allclose(Kr, Kr.T) and np.all(np.linalg.eigvalsh(Kr) > 0) and rom.r == 12
+    truth = {"alpha": 3.0, "beta": 0.002, "young_modulus": 1.2e5}
+    sched2 = PressureSchedule.from_dict([0.0, 0.1], {"c": [4e3, 0.0]}, names)
+    rec, log = idn.synthesize_recording(model, sched2, 0.3, parameters=truth, dt=2e-3, noise_mm=0.002,
+                                        frame_offset=(1, 0, -1, 2, 0, 1))
+    fit = idn.fit_parameters(model, [idn.Recording(rec, log, "p2")], fit=("young_modulus",),
+                             initial={"alpha": 3.0, "beta": 0.002, "young_modulus": 2.4e5}, dt=2e-3,
+                             progress=False, max_iter=40, time_offset=0.0, simulator="linear")
+    assert abs(fit.values["young_modulus"] / truth["young_modulus"] - 1) < 0.003, fit.values
