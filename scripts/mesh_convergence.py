@@ -2,8 +2,9 @@
 
 For each case (robot TOML x element) on the nonlinear model, gravity on:
   - tip sag: |tip displacement| of the gravity equilibrium from the undeformed mesh (m)
-  - tip response: |tip displacement| of the equilibrium with ``--cavity`` at its max_pressure, from the gravity
-    equilibrium (m) -- the single-cavity response the shipped calibration is made of
+  - linear tip gain: |C K^-1 H^T| of ``--cavity`` at the gravity equilibrium (m/Pa): the small-pressure response
+  - tip response: |tip displacement| of the equilibria with ``--cavity`` at ``--pressures`` (default max_pressure),
+    from the gravity equilibrium (m) -- the single-cavity response the shipped calibration is made of
   - the first two natural frequencies of the linearization at the gravity equilibrium (Hz)
 Each case is one JSON in --out (resumable: finished cases are skipped); ``summary`` prints the table
 (docs/mesh_convergence.md's numbers) and writes summary.json and a figure.
@@ -24,7 +25,7 @@ import numpy as np
 
 
 def run_case(robot_path: Path, element: str, cavity: str, out: Path, gain: float | None = None,
-             energy_degree: int | None = None) -> dict:
+             energy_degree: int | None = None, pressures=None) -> dict:
     import softjax as sj
 
     tag = ("" if gain is None else f"_gain{gain:g}") + ("" if energy_degree is None else f"_q{energy_degree}")
@@ -53,64 +54,86 @@ def run_case(robot_path: Path, element: str, cavity: str, out: Path, gain: float
     t_grav = time.perf_counter() - t0
     x_g = np.asarray(model.marker_positions(grav.u))[tip]
     act = {a.name: a for a in robot.actuators}[cavity]
-    z = np.zeros(model.m)
-    z[model.cavity_names.index(cavity)] = act.max_pressure
-    t0 = time.perf_counter()
-    eq = sj.solve_equilibrium(model, None, z, u0=grav.u, max_iter=60)
-    t_cav = time.perf_counter() - t0
-    x_c = np.asarray(model.marker_positions(eq.u))[tip]
-    dv = np.asarray(model.cavity_volumes(eq.u)) / np.asarray(model.cavity_volumes(model.zero())) - 1.0
+    c = model.cavity_names.index(cavity)
     t0 = time.perf_counter()
     lin = sj.linearize(model, grav.u, np.zeros(model.m))
     freqs, _ = sj.lowest_modes(lin.K, lin.M, 2)
+    g_lin = lin.static_gain()[3 * tip:3 * tip + 3, c]  # m/Pa, the linear (small-pressure) response at q0
     t_modes = time.perf_counter() - t0
     res = {
         "robot": str(robot_path), "case": path.stem, "element": element,
-        "energy_quadrature_degree": model.element.energy_degree, "nodes": model.mesh.n_nodes, "tets": model.mesh.n_tets,
+        "energy_quadrature_degree": model.element.energy_degree,
+        "nodes": model.mesh.n_nodes, "tets": model.mesh.n_tets,
         "free_dofs": model.n, "cavity": cavity, "max_pressure_Pa": act.max_pressure,
         "pressure_gain": act.pressure_gain,
         "tip_sag_m": float(np.linalg.norm(x_g - x_rest)),
-        "tip_response_m": float(np.linalg.norm(x_c - x_g)),
-        "tip_response_vector_m": (x_c - x_g).tolist(),
-        "cavity_volume_change": float(dv[model.cavity_names.index(cavity)]),
+        "tip_linear_gain_m_per_100kPa": float(np.linalg.norm(g_lin) * 1e5),
         "frequencies_Hz": [float(f) for f in freqs],
-        "converged": bool(grav.converged and eq.converged),
-        "newton_iterations": {"gravity": int(grav.iterations), "cavity": int(eq.iterations)},
-        "seconds": {"setup": t_setup, "gravity_equilibrium": t_grav, "cavity_equilibrium": t_cav, "modes": t_modes},
+        "responses": {},
+        "seconds": {"setup": t_setup, "gravity_equilibrium": t_grav, "linearization_modes": t_modes},
     }
     out.mkdir(parents=True, exist_ok=True)
+    path.with_suffix(".partial").write_text(json.dumps(res, indent=1))
+    u = grav.u
+    for p in [act.max_pressure] if pressures is None else pressures:
+        z = np.zeros(model.m)
+        z[c] = p
+        t0 = time.perf_counter()
+        try:
+            eq = sj.solve_equilibrium(model, None, z, u0=u, max_iter=60)
+            ok = bool(eq.converged)
+        except sj.SoftjaxError as exc:  # past a limit point: recorded, not fatal
+            res["responses"][f"{p:g}"] = {"converged": False, "error": str(exc).splitlines()[0],
+                                          "seconds": time.perf_counter() - t0}
+            break
+        u = eq.u
+        x_c = np.asarray(model.marker_positions(eq.u))[tip]
+        dv = np.asarray(model.cavity_volumes(eq.u)) / np.asarray(model.cavity_volumes(model.zero())) - 1.0
+        res["responses"][f"{p:g}"] = {"tip_response_m": float(np.linalg.norm(x_c - x_g)),
+                                      "tip_response_vector_m": (x_c - x_g).tolist(),
+                                      "cavity_volume_change": float(dv[c]), "converged": ok,
+                                      "newton_iterations": int(eq.iterations), "seconds": time.perf_counter() - t0}
+        path.with_suffix(".partial").write_text(json.dumps(res, indent=1))
+    top = res["responses"].get(f"{act.max_pressure:g}")
+    if top and top["converged"]:  # the headline numbers (the shipped calibration's single-cavity response)
+        res["tip_response_m"] = top["tip_response_m"]
+        res["cavity_volume_change"] = top["cavity_volume_change"]
     path.write_text(json.dumps(res, indent=1))
+    path.with_suffix(".partial").unlink(missing_ok=True)
     print(json.dumps(res, indent=1))
     return res
 
 
-QUANTITIES = [("tip_response_m", 1e3, "tip response (mm)"), ("tip_sag_m", 1e3, "tip sag (mm)"),
-              ("f1", 1.0, "f1 (Hz)"), ("f2", 1.0, "f2 (Hz)")]
-
-
-def _value(r, key):
-    return r["frequencies_Hz"][int(key[1]) - 1] if key in ("f1", "f2") else r[key]
+def _response(r, p):
+    x = r.get("responses", {}).get(f"{p:g}")
+    return x["tip_response_m"] * 1e3 if x and x.get("converged") else None
 
 
 def summary(out: Path) -> None:
-    """Table (markdown on stdout and summary.json) and figure of every finished case in ``out``."""
-    rows = [json.loads(p.read_text()) for p in sorted(out.glob("*.json")) if p.name != "summary.json"]
+    """Table (markdown on stdout and summary.json) and figure of every case in ``out`` (finished or partial)."""
+    files = sorted(set(out.glob("*.json")) | set(out.glob("*.partial")))
+    rows = [json.loads(p.read_text()) for p in files if p.name != "summary.json"]
     table = []
     for r in rows:
-        table.append({"case": r.get("case", Path(r["robot"]).stem), "mesh": Path(r["robot"]).stem,
-                      "element": r["element"], "q": r.get("energy_quadrature_degree", 1 if r["element"] == "P1" else 2), "gain": r["pressure_gain"],
-                      "dofs": r["free_dofs"], "tets": r["tets"],
-                      **{k: _value(r, k) * s for k, s, _ in QUANTITIES},
-                      "volume_change": r["cavity_volume_change"], "converged": r["converged"],
-                      "seconds": sum(r["seconds"].values())})
-    table.sort(key=lambda t: (t["gain"] != 1.0, t["element"], t["dofs"]))
+        table.append({"case": r["case"], "mesh": Path(r["robot"]).stem, "element": r["element"],
+                      "q": r["energy_quadrature_degree"], "gain": r["pressure_gain"], "dofs": r["free_dofs"],
+                      "tets": r["tets"], "linear_gain_mm_per_100kPa": r["tip_linear_gain_m_per_100kPa"] * 1e3,
+                      "tip_100kPa_mm": _response(r, 1e5), "tip_200kPa_mm": _response(r, 2e5),
+                      "volume_200kPa": (r["responses"].get("200000") or {}).get("cavity_volume_change"),
+                      "tip_sag_mm": r["tip_sag_m"] * 1e3, "f1": r["frequencies_Hz"][0], "f2": r["frequencies_Hz"][1],
+                      "finished": "responses" in r and not str(files[rows.index(r)]).endswith(".partial"),
+                      "seconds": sum(r["seconds"].values()) + sum(x["seconds"] for x in r["responses"].values())})
+    table.sort(key=lambda t: (not t["mesh"].startswith("arm_coarse"), t["element"], t["dofs"]))
     (out / "summary.json").write_text(json.dumps(table, indent=1))
-    print("| case | element | free DOFs | tets | tip response (mm) | cavity volume | tip sag (mm) | f1 (Hz) | f2 (Hz) "
-          "| time (s) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    fmt = lambda v, f: "—" if v is None else format(v, f)  # noqa: E731
+    print("| case | element | free DOFs | tets | linear gain (mm/100 kPa) | tip at 100 kPa (mm) | tip at 200 kPa (mm) "
+          "| cavity volume at 200 kPa | tip sag (mm) | f1 (Hz) | f2 (Hz) | time (s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for t in table:
-        print(f"| {t['case']} | {t['element']} (q{t['q']}) | {t['dofs']:,} | {t['tets']:,} | {t['tip_response_m']:.2f} "
-              f"| {t['volume_change']:+.0%} | {t['tip_sag_m']:.3f} | {t['f1']:.3f} | {t['f2']:.3f} | {t['seconds']:.0f} |")
+        print(f"| {t['case']} | {t['element']} (q{t['q']}) | {t['dofs']:,} | {t['tets']:,} "
+              f"| {t['linear_gain_mm_per_100kPa']:.2f} | {fmt(t['tip_100kPa_mm'], '.2f')} "
+              f"| {fmt(t['tip_200kPa_mm'], '.2f')} | {fmt(t['volume_200kPa'], '+.0%')} | {t['tip_sag_mm']:.3f} "
+              f"| {t['f1']:.3f} | {t['f2']:.3f} | {t['seconds']:.0f}{'' if t['finished'] else ' (partial)'} |")
     try:
         import matplotlib
 
@@ -119,16 +142,16 @@ def summary(out: Path) -> None:
     except ImportError:  # pragma: no cover
         return
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
-    curved = [t for t in table if t["gain"] == 1.0 and not t["mesh"].startswith("arm_coarse")]
-    faceted = [t for t in table if t["gain"] == 1.0 and t["mesh"].startswith("arm_coarse") and t["q"] in (1, 2)]
-    for ax, (key, label) in zip(axes, [("tip_response_m", "tip response, cavity_1 at 200 kPa (mm)"),
-                                       ("f1", "first frequency (Hz)"), ("tip_sag_m", "tip sag under gravity (mm)")]):
-        for fam, mk in ((curved, "o-"), (faceted, "s--")):
+    fams = {"curved arm (arm_ccurved, arm_paper, arm_fine)": [t for t in table if not t["mesh"].startswith("arm_coarse")],
+            "faceted arm_coarse": [t for t in table if t["mesh"].startswith("arm_coarse") and t["q"] <= 2]}
+    for ax, (key, label) in zip(axes, [("linear_gain_mm_per_100kPa", "linear tip gain, cavity_1 (mm / 100 kPa)"),
+                                       ("tip_200kPa_mm", "tip response, cavity_1 at 200 kPa (mm)"),
+                                       ("f1", "first frequency (Hz)")]):
+        for (name, fam), mk in zip(fams.items(), ("o-", "s--")):
             for el, c in (("P1", "C0"), ("P2", "C3")):
-                pts = sorted((t["dofs"], t[key]) for t in fam if t["element"] == el)
+                pts = sorted((t["dofs"], t[key]) for t in fam if t["element"] == el and t[key] is not None)
                 if pts:
                     x, y = zip(*pts)
-                    name = "curved arm" if fam is curved else "faceted arm_coarse"
                     ax.plot(x, y, mk, color=c, label=f"{el}, {name}")
         ax.set_xscale("log")
         ax.set_xlabel("free DOFs")
@@ -149,6 +172,8 @@ def main(argv=None):
     r.add_argument("--cavity", default="cavity_1")
     r.add_argument("--pressure-gain", type=float, default=None, help="override every actuator's pressure_gain")
     r.add_argument("--energy-degree", type=int, default=None, help="quadrature degree of the energy (check)")
+    r.add_argument("--pressures", default=None, help="comma-separated pressures (Pa) solved in sequence, "
+                   "each from the last (default: max_pressure; '' for the linear quantities only)")
     r.add_argument("--out", type=Path, default=Path("docs/mesh_convergence"))
     s = sub.add_parser("summary")
     s.add_argument("--out", type=Path, default=Path("docs/mesh_convergence"))
@@ -156,7 +181,8 @@ def main(argv=None):
     if a.cmd == "run":
         for robot in a.robot:
             for el in a.element:
-                run_case(robot, el, a.cavity, a.out, a.pressure_gain, a.energy_degree)
+                run_case(robot, el, a.cavity, a.out, a.pressure_gain, a.energy_degree,
+                         None if a.pressures is None else [float(x) for x in a.pressures.split(",") if x])
     else:
         summary(a.out)
 

@@ -5,7 +5,9 @@ The recording: small-motion multi-step schedule (20 kPa steps on three cavities 
 linearization at the gravity equilibrium is the exact model), 3 s at 120 Hz, 0.2 mm noise, 2 % gaps, rotated and
 shifted mocap frame, trapezoidal rule at 5 ms, truth E = 983 kPa (the shipped Dragon Skin 30), alpha/beta as in
 arm_paper.toml. Each fit estimates E only (alpha, beta at the truth, the frame fitted, no clock offset), with the
-reduced linear simulator (the default) from E0 = 2 x truth. Every model uses pressure_gain = 1 (a gain is a
+reduced linear simulator (the default) from E0 = truth (the fit's E grid presearch then spans truth x/÷ 3; from
+2 x truth its top, 6 x truth, has no gravity equilibrium at the rollout's rtol 1e-11 on P2 arm_coarse: the round-off
+floor of a stiff P2 model, measured). Every model uses pressure_gain = 1 (a gain is a
 calibration, not physics). One JSON per model in --out (resumable).
 
     python scripts/p2_identification.py --out docs/mesh_convergence/identification
@@ -30,7 +32,8 @@ import softjax as sj  # noqa: E402
 
 
 def robot(mesh: str, element: str):
-    r = dataclasses.replace(sj.load_robot(ROOT / "meshes" / f"arm_{mesh}.toml"), element=element)
+    path = Path(mesh) if mesh.endswith(".toml") else ROOT / "meshes" / f"arm_{mesh}.toml"  # a shipped arm or a TOML
+    r = dataclasses.replace(sj.load_robot(path), element=element)
     return dataclasses.replace(r, actuators=tuple(dataclasses.replace(a, pressure_gain=1.0) for a in r.actuators))
 
 
@@ -39,6 +42,7 @@ def main():
     ap.add_argument("--out", type=Path, default=Path("docs/mesh_convergence/identification"))
     ap.add_argument("--truth-mesh", default="paper")
     ap.add_argument("--fit", nargs="+", default=["coarse:P1", "coarse:P2", "paper:P1"])
+    ap.add_argument("--start", type=float, default=1.0, help="E0 / truth")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     truth_robot = robot(a.truth_mesh, "P2")
@@ -62,17 +66,17 @@ def main():
         print(f"recording on arm_{a.truth_mesh} P2 ({model.n} DOF) in {meta['seconds']:.0f} s", flush=True)
         del model
     for spec in a.fit:
-        mesh, el = spec.split(":")
-        path = a.out / f"fit_{mesh}_{el}.json"
+        mesh, el = spec.rsplit(":", 1)
+        path = a.out / f"fit_{Path(mesh).stem.removeprefix('arm_')}_{el}.json"
         if path.exists():
             print(path.read_text())
             continue
         t0 = time.perf_counter()
         model = sj.FEModel.from_robot(robot(mesh, el))
         fit = idn.fit_parameters(model, [idn.Recording(rec, log, "p2-truth")], fit=("young_modulus",),
-                                 initial={**truth, "young_modulus": 2 * truth["young_modulus"]}, dt=5e-3,
+                                 initial={**truth, "young_modulus": a.start * truth["young_modulus"]}, dt=5e-3,
                                  progress=False, max_iter=40, time_offset=0.0)
-        res = {"model": f"arm_{mesh} {el}", "free_dofs": model.n, "young_modulus": fit.values["young_modulus"],
+        res = {"model": f"arm_{Path(mesh).stem.removeprefix('arm_')} {el}", "start_over_truth": a.start, "free_dofs": model.n, "young_modulus": fit.values["young_modulus"],
                "std": fit.std.get("young_modulus"), "ratio_to_truth": fit.values["young_modulus"] / truth["young_modulus"],
                "rmse_m": fit.rmse_m, "converged": fit.converged, "iterations": fit.iterations,
                "seconds": time.perf_counter() - t0, "recording": meta}

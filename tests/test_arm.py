@@ -21,7 +21,10 @@ def test_arm_model_structure(arm_robot, arm_model):
 
 def test_arm_gravity_equilibrium(arm_robot, arm_model, arm_gravity):
     eq = arm_gravity
-    assert eq.converged and eq.residual <= 1e-9
+    # the round-off floor of this arm's internal forces is ~1e-9 relative (measured 1.03e-9 with the element
+    # refactor of issue 16, 1.06e-9 on jax < 0.10.1, just below 1e-9 before): 1e-8 checks that Newton reached the
+    # floor, tighter than the solver's own floor window (1e3 rtol = 1e-7)
+    assert eq.converged and eq.residual <= 1e-8
     tip0 = arm_model.marker_rest[-1]
     tip = np.asarray(arm_model.marker_positions(eq.u))[-1]
     sag = tip0[2] - tip[2]
