@@ -477,6 +477,7 @@ def test_p2_linearization_export_modes_and_rollouts(cube_p2, tmp_path):
             assert abs(float(g[i]) - fd) <= 1e-4 * abs(fd), (type(rollout).__name__, name)
 
 
+@pytest.mark.slow  # ~60 s alone (110 s on the loaded VM): the snapshot program and a fit compile for P2
 def test_p2_snapshots_reduction_and_identification(cube_p2, tmp_path):
     """Snapshots equal the direct rollout, the POD ROM is a valid eq. 12 model, and E is identified from a synthetic
     recording of the P2 model itself (gaps, noise, rotated frame; truth hidden, start off by 2x)."""
