@@ -78,6 +78,8 @@ class FitResult:
     timings: dict = dataclasses.field(default_factory=dict)  # seconds per phase
     at_bounds: list = dataclasses.field(default_factory=list)  # parameters that ended on a bound (not converged)
     presearch: list = dataclasses.field(default_factory=list)  # (E, rms of the frame/offset fit) of the E grid
+    # "corrected": the Fisher standard errors of the nonlinear and of the reduced model (std is their sandwich)
+    std_details: dict = dataclasses.field(default_factory=dict)
     # per recording (F, k, 3) model frame
     simulated: list[Float[np.ndarray, "F k 3"]] = dataclasses.field(default_factory=list, repr=False)
     # registered measurements (F, k, 3)
@@ -107,6 +109,8 @@ class FitResult:
         out["reduction_check_m"] = self.reduction_check_m
         out["timings_s"] = self.timings
         out["at_bounds"] = self.at_bounds
+        for key, sd in self.std_details.items():
+            out[key] = {k: float(v) for k, v in sd.items()}
         return out
 
 
@@ -166,8 +170,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                    time_offset="auto", fit_time_offset: bool | None = None, max_offset: float = 0.5,
                    optimizer: str = "lbfgs", max_iter: int = 60, learning_rate: float = 0.05, gtol: float = 1e-6,
                    ftol: float = 1e-7, bounds: dict | None = None, checkpoint=None, progress: bool = True,
-                   compute_std: bool = True, n_modes: int = 16, max_rounds: int = 4,
-                   round_rtol: float = 1e-3) -> FitResult:
+                   compute_std: bool = True, n_modes: int = 16, max_rounds: int | None = None,
+                   round_rtol: float | None = None, nonlinear_dt: float | None = None) -> FitResult:
     """Fit ``fit`` (subset of alpha, beta, young_modulus) to ``recordings`` (list of :class:`Recording`).
 
     ``initial``: starting values (default: the robot's). ``frame``: "auto" or "fit" (the closed-form optimal rigid
@@ -180,7 +184,12 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     ``simulator``: "reduced" (default: the linearized model projected on the ``n_modes`` lowest modes + static
     actuation shapes, exact ZOH discretization, so the fitted damping carries no time-step error; the basis is
     rebuilt at the estimate after each round until the parameters move by less than ``round_rtol``), "linear"
-    (full-order linearized model, ``integrator`` with step ``dt``) or "nonlinear" (full-order eq. 1).
+    (full-order linearized model, ``integrator`` with step ``dt``), "nonlinear" (full-order eq. 1, differentiated
+    through its modified-Newton steps: small and moderate motions) or "corrected" (large motions: the reduced
+    model plus the defect of the full-order nonlinear model at the previous round's estimate, simulated on the
+    host at ``nonlinear_dt``, default dt / 4; rounds until the parameters move by less than ``round_rtol``, a fixed
+    point that is the nonlinear model's unbiased estimate; see :class:`~identification.problem.Simulation`).
+    ``max_rounds`` / ``round_rtol`` default to 4 / 1e-3, for "corrected" to 12 / 1e-4.
     """
     t_start = time.perf_counter()
     lap = _Laps(t_start)
@@ -198,8 +207,11 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     lo_hi = parameter_bounds(p0, bounds)
     offs = time_offsets(time_offset, len(recordings))
     recs = check_recordings(model, recordings, offs, max_offset)
+    corrected = simulator == "corrected"
+    max_rounds = (12 if corrected else 4) if max_rounds is None else max_rounds
+    round_rtol = (1e-4 if corrected else 1e-3) if round_rtol is None else round_rtol
     sim = Simulation(model, recs, offs, p0, simulator=simulator, dt=dt, integrator=integrator, n_modes=n_modes,
-                     max_offset=max_offset)
+                     max_offset=max_offset, nonlinear_dt=nonlinear_dt)
     lap("setup (reduced basis)" if sim.reduced else "setup")
 
     # ---- starting values: E from a coarse grid (when fitted), then frame and offset per recording
@@ -211,8 +223,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
             lo_hi["young_modulus"] = (p0["young_modulus"] / 10.0, p0["young_modulus"] * 10.0)
     else:
         sim0 = sim.jitted(p0, sim.basis)
-    Y0 = [np.asarray(y) for y, _ in sim0]
     lap("start values (E grid, frame, offset)")
+    Y0 = [np.asarray(y) for y, _ in sim0]
     reg = initial_registration(recs, Y0, offs, sim.steps, frame=frame, dt=dt, max_offset=max_offset)
     offset_method = ("given" if all(o != "auto" for o in offs) else "grid search on the initial simulation") + (
         ", then fitted" if fit_time_offset else "")
@@ -244,8 +256,9 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     nrm = np.linalg.norm(r.reshape(-1, 3), axis=1)
     maskall = np.concatenate([np.asarray(d.mask).reshape(-1) for d in problem.observed]) > 0
     std, corr = {k: float("nan") for k in fit}, np.full((len(fit), len(fit)), np.nan)
+    std_details: dict = {}
     if compute_std:
-        std, corr = standard_errors(problem, theta_np, phys, Ys, r, maskall, sim.basis)
+        std, corr = standard_errors(problem, theta_np, phys, Ys, r, maskall, sim.basis, details=std_details)
     transforms, offsets_out, meas_reg = _registrations(problem, theta_np, reg.methods, recs)
     lap("standard errors")
     f1, zeta = _mode1(model, phys)
@@ -261,5 +274,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                      not_identifiable=correlated_pairs(fit, corr), history=run.history,
                      seconds=time.perf_counter() - t_start, initial={k: p_user[k] for k in PARAMETERS},
                      presearch=presearch, simulator=simulator, rounds=run.rounds, reduction_check_m=reduction_check,
-                     timings=lap.timings, at_bounds=run.at_bounds, simulated=sims, measured=meas_reg,
+                     timings=dict(lap.timings, **({"nonlinear simulations (within the phases)":
+                                                   sim.nonlinear_seconds} if corrected else {})),
+                     at_bounds=run.at_bounds, std_details=std_details, simulated=sims, measured=meas_reg,
                      times=[np.asarray(d.times) for d in problem.observed])

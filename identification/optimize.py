@@ -23,7 +23,8 @@ from tqdm import tqdm
 
 from softjax.errors import SoftjaxError
 
-__all__ = ["NoDecrease", "signature", "Checkpoint", "Descent", "Stopping", "OptimizerRun", "optimize"]
+__all__ = ["NoDecrease", "signature", "Checkpoint", "Descent", "Stopping", "OptimizerRun", "optimize",
+           "anderson_step"]
 
 
 class NoDecrease(SoftjaxError):
@@ -56,6 +57,8 @@ class OptimizerRun:
     rounds: list = dataclasses.field(default_factory=list)  # per round: iterations so far, parameters at its end
     converged: bool = False
     at_bounds: list = dataclasses.field(default_factory=list)
+    # "corrected": per round (log p at the correction point, log p at the round's optimum) of the fitted parameters
+    fixed_point: list = dataclasses.field(default_factory=list)
 
 
 class Checkpoint:
@@ -84,7 +87,8 @@ class Checkpoint:
         tmp = self.path.with_suffix(self.path.suffix + ".tmp")
         tmp.write_bytes(pickle.dumps({"signature": self.signature, "theta": np.asarray(run.theta),
                                       "state": run.state, "history": run.history, "it": run.it,
-                                      "round": run.round, "basis_at": run.basis_at}))
+                                      "round": run.round, "basis_at": run.basis_at,
+                                      "fixed_point": run.fixed_point}))
         tmp.replace(self.path)
 
 
@@ -170,6 +174,7 @@ def _resume(run: OptimizerRun, saved: dict, sim) -> None:
     run.theta, run.state = jnp.asarray(saved["theta"]), saved["state"]
     run.history, run.it = saved["history"], saved["it"]
     run.round, run.basis_at = saved.get("round", 1), saved.get("basis_at")
+    run.fixed_point = saved.get("fixed_point", [])
     if sim.reduced and run.basis_at is not None:
         sim.rebuild_basis(run.basis_at)
 
@@ -221,16 +226,50 @@ def _end_of_round(run: OptimizerRun, objective, sim, stop: Stopping, round_done:
     if not sim.reduced:
         run.converged = round_done and not run.stopped
         return True
+    corrected = getattr(sim, "corrected", False)
     ref = run.basis_at
     moved = ref is None or max(abs(cur[k] / ref[k] - 1) for k in fit) > stop.round_rtol
     if round_done and not moved:
         run.converged = True
         return True
-    if run.it >= stop.max_iter or run.round >= stop.max_rounds or run.at_bounds or run.stopped:
+    # "corrected": a bound reached in an intermediate round (a defect made at poor values) is not the end
+    bounded = run.at_bounds and not (corrected and run.round < stop.max_rounds - 1)
+    if run.it >= stop.max_iter or run.round >= stop.max_rounds or bounded or run.stopped:
         run.converged = False
         return True
-    run.basis_at, run.round, run.small = cur, run.round + 1, 0
+    nxt = cur
+    if corrected and ref is not None:  # the next correction point: Anderson-accelerated fixed-point iteration
+        sp = objective.problem.space
+        x = np.array([np.log(ref[k] / sp.p0[k]) for k in fit])
+        g = np.array([np.log(cur[k] / sp.p0[k]) for k in fit])
+        run.fixed_point.append((x, g))
+        x_next = np.clip(anderson_step(run.fixed_point), sp.lo[:sp.nphys], sp.hi[:sp.nphys])
+        nxt = dict(cur, **{k: float(sp.p0[k] * np.exp(x_next[i])) for i, k in enumerate(fit)})
+    run.basis_at, run.round, run.small = nxt, run.round + 1, 0
     return False
+
+
+def anderson_step(history, *, memory: int | None = None, max_step: float = 0.5):
+    """Next point of the fixed-point iteration x = G(x) from ``history`` [(x_i, G(x_i))] (Anderson acceleration,
+    type II, over the last ``memory`` pairs, default dim + 1): x+ = G(x_k) - (dX + dF) gamma with gamma the least-
+    squares solution of dF gamma = f_k, f = G(x) - x. For a linear map it is exact after dim + 1 steps (the
+    correction's slow contraction, J_red^T J_nl far from J_red^T J_red on large motions, needs it). Falls back to
+    the plain step G(x_k) when the accelerated one moves more than ``max_step`` from it (log units)."""
+    xs = np.array([h[0] for h in history])
+    gs = np.array([h[1] for h in history])
+    m = xs.shape[1] + 1 if memory is None else memory
+    xs, gs = xs[-(m + 1):], gs[-(m + 1):]
+    plain = gs[-1]
+    if len(xs) < 2:
+        return plain
+    fs = gs - xs
+    dF = np.diff(fs, axis=0).T
+    dX = np.diff(xs, axis=0).T
+    gamma = np.linalg.lstsq(dF, fs[-1], rcond=1e-10)[0]
+    step = plain - (dX + dF) @ gamma
+    if not np.all(np.isfinite(step)) or np.max(np.abs(step - plain)) > max_step:
+        return plain
+    return step
 
 
 def optimize(objective, descent: Descent, sim, stop: Stopping, checkpoint: Checkpoint, *, progress: bool,
@@ -247,8 +286,10 @@ def optimize(objective, descent: Descent, sim, stop: Stopping, checkpoint: Check
         round_done = _iterate_round(run, objective, descent, sim, stop, checkpoint, bar, t_start)
         if _end_of_round(run, objective, sim, stop, round_done):
             break
-        # next round: the reduced basis at the current estimate, a fresh L-BFGS memory
+        # next round: the reduced basis (and correction) at the next point, a fresh L-BFGS memory
         sim.rebuild_basis(run.basis_at)
+        if getattr(sim, "corrected", False):  # back inside the bounds (the clipped loss is flat outside them)
+            run.theta = objective.inside_bounds(run.theta)
         run.state = descent.fresh_state(run.theta)
         checkpoint.save(run)
     if bar is not None:

@@ -12,6 +12,7 @@ optionally the time offsets (:class:`Problem`), in coordinates whitened by the G
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import jax
 import jax.numpy as jnp
@@ -25,7 +26,7 @@ from softjax.schedule import PressureSchedule
 from .recordings import MarkerRecording
 from .registration import estimate_frame_and_offset, kabsch, rotation_matrix, rotation_vector
 
-__all__ = ["PARAMETERS", "Recording", "parse_parameters", "starting_values", "parameter_bounds", "time_offsets",
+__all__ = ["PARAMETERS", "SIMULATORS", "Recording", "parse_parameters", "starting_values", "parameter_bounds", "time_offsets",
            "check_recordings", "rollout_params", "marker_positions_at", "Simulation", "presearch_young_modulus",
            "Observed", "InitialRegistration", "initial_registration", "ParameterSpace", "Problem", "WhitenedLoss"]
 
@@ -122,26 +123,48 @@ def marker_positions_at(Y, Yd, times, dt, T):
             + (3 * w2 - 2 * w3) * Y[k0 + 1] + (w3 - w2) * dt * Yd[k0 + 1])
 
 
+SIMULATORS = ("reduced", "corrected", "linear", "nonlinear")
+
+
 class Simulation:
     """The model's markers under each recording's pressure log, on the step grid t_k = k dt.
 
     ``simulator``: "reduced" (:class:`softjax.ReducedRollout` about the starting values ``p0``, the step averages of
-    the log held over each step; the basis ``basis`` is rebuilt between rounds), "linear" or "nonlinear" (full
-    order, the log sampled at the steps). Calling it with a dict of alpha, beta, E returns per recording (markers
-    (T+1, k, 3), marker velocities or None); :attr:`jitted` is the compiled call."""
+    the log held over each step; the basis ``basis`` is rebuilt between rounds), "corrected" (the reduced model plus
+    a nonlinear defect correction, below), "linear" or "nonlinear" (full order, the log sampled at the steps).
+    Calling it with a dict of alpha, beta, E returns per recording (markers (T+1, k, 3), marker velocities or None);
+    :attr:`jitted` is the compiled call.
+
+    "corrected" (large motions): y(theta) = y_red(theta) + c, with the defect c = y_nl(theta_k) - y_red(theta_k) of
+    the full-order nonlinear model (:class:`softjax.NonlinearSimulator`, step ``nonlinear_dt``) at the point
+    theta_k the fit's rounds choose (none in the first round: a plain reduced fit; then its optimum; then
+    Anderson-accelerated fixed-point steps), recomputed with the basis between rounds. At the fixed point theta* the model
+    equals y_nl(theta*) and the surrogate's gradient vanishes: J_red^T (y_meas - y_nl(theta*)) = 0, whose solution is
+    unbiased to first order in the noise (the estimate's covariance is the sandwich of J_red and J_nl,
+    :func:`identification.uncertainty.standard_errors`). The basis then is the pair (V, [c per recording])."""
 
     def __init__(self, model, recs, offsets, p0: dict, *, simulator: str, dt: float, integrator: str,
-                 n_modes: int, max_offset: float):
+                 n_modes: int, max_offset: float, nonlinear_dt: float | None = None):
+        if simulator not in SIMULATORS:
+            raise SoftjaxError(f"unknown simulator {simulator!r} ({', '.join(SIMULATORS)})")
+        self.model = model
         self.robot = model.robot
         self.dt = dt
         self.n_modes = n_modes
-        self.reduced = simulator == "reduced"
+        self.integrator = integrator
+        self.corrected = simulator == "corrected"
+        self.reduced = simulator in ("reduced", "corrected")
+        self.logs = [r.pressures for r in recs]
+        self.nonlinear_dt = (dt / 4 if nonlinear_dt is None else float(nonlinear_dt))
+        if self.corrected:
+            ratio = dt / self.nonlinear_dt
+            if not (self.nonlinear_dt > 0 and abs(ratio - round(ratio)) < 1e-9):
+                raise SoftjaxError(f"nonlinear_dt = {nonlinear_dt!r} s must divide the fit's dt = {dt} s")
+        self.nonlinear_seconds = 0.0  # time spent in the nonlinear simulations of the correction
         if self.reduced:
             self.rollout = ReducedRollout(model, dt, reference=rollout_params(self.robot, p0), n_modes=n_modes)
         else:
-            Roll = {"linear": LinearRollout, "nonlinear": NonlinearRollout}.get(simulator)
-            if Roll is None:
-                raise SoftjaxError(f"unknown simulator {simulator!r} (reduced, linear, nonlinear)")
+            Roll = {"linear": LinearRollout, "nonlinear": NonlinearRollout}[simulator]
             self.rollout = Roll(model, dt, integrator)
         self.inputs = []  # per recording: the pressures on the step grid and the number of steps
         for r, off in zip(recs, offsets):
@@ -155,6 +178,9 @@ class Simulation:
                 Z = r.pressures.sample(np.arange(T + 1) * dt)
             self.inputs.append((jnp.asarray(Z), T))
         self.basis = self.rollout.V if self.reduced else None  # the current reduced basis (rebuilt between rounds)
+        if self.corrected:  # no correction until the first nonlinear simulation (the E grid uses y_red only)
+            k = len(model.marker_names)
+            self.basis = (self.basis, [(jnp.zeros((T + 1, k, 3)),) * 2 for _, T in self.inputs])
         self.jitted = jax.jit(self.__call__)
 
     @property
@@ -165,24 +191,64 @@ class Simulation:
     def __call__(self, phys: dict, V=None):
         """Per recording (markers on the step grid, marker velocities or None)."""
         p = rollout_params(self.robot, phys)
+        V = self.basis if V is None else V
+        if self.corrected:
+            V, C = V
+            out = []
+            for (Z, _), (c, cd) in zip(self.inputs, C):
+                Y, Yd = self.rollout(p, Z, rates=True, basis=V)
+                out.append((Y + c, Yd + cd))
+            return out
         if self.reduced:
-            return [self.rollout(p, Z, rates=True, basis=self.basis if V is None else V) for Z, _ in self.inputs]
+            return [self.rollout(p, Z, rates=True, basis=V) for Z, _ in self.inputs]
         return [(self.rollout(p, Z), None) for Z, _ in self.inputs]
 
     def basis_at(self, phys: dict, n_modes: int | None = None):
-        """The reduced basis of the linearization at ``phys`` (with ``n_modes`` modes, default the fit's)."""
-        if n_modes is None:
-            return jnp.asarray(self.rollout.basis_at(rollout_params(self.robot, phys)))
+        """The reduced basis of the linearization at ``phys`` (with ``n_modes`` modes, default the fit's); for
+        "corrected" paired with the current correction."""
         n_saved = self.rollout.n_modes
-        self.rollout.n_modes = n_modes
+        self.rollout.n_modes = n_saved if n_modes is None else n_modes
         try:
-            return jnp.asarray(self.rollout.basis_at(rollout_params(self.robot, phys)))
+            V = jnp.asarray(self.rollout.basis_at(rollout_params(self.robot, phys)))
         finally:
             self.rollout.n_modes = n_saved
+        return (V, self.basis[1]) if self.corrected else V
 
     def rebuild_basis(self, phys: dict) -> None:
-        """Reduced model: the basis at the estimate ``phys`` for the next round."""
+        """Reduced model: the basis at the estimate ``phys`` for the next round; "corrected": also the defect
+        y_nl - y_red there (one nonlinear simulation per recording)."""
         self.basis = self.basis_at(phys)
+        if self.corrected:
+            V = self.basis[0]
+            Ys_red = jax.jit(lambda ph, V: [self.rollout(rollout_params(self.robot, ph), Z, rates=True, basis=V)
+                                            for Z, _ in self.inputs])(phys, V)
+            C = [(Y_nl - Y, Yd_nl - Yd) for (Y_nl, Yd_nl), (Y, Yd) in zip(self.nonlinear(phys), Ys_red)]
+            self.basis = (V, C)
+
+    def nonlinear_markers(self, phys: dict) -> list:
+        """Per recording the full-order nonlinear (markers, marker rates), each (T+1, k, 3), on the step grid (host
+        :class:`softjax.NonlinearSimulator` at ``nonlinear_dt``, from the static equilibrium under the log's
+        pressures at t = 0; the rates by central differences on the simulator's finer steps)."""
+        import softjax as sj  # the host simulator (not part of the traced model)
+
+        t0 = time.perf_counter()
+        r = self.robot
+        mat = sj.Material(float(phys["young_modulus"]), r.poisson_ratio, r.density)
+        nl = sj.NonlinearSimulator(self.model, self.nonlinear_dt, self.integrator, material=mat,
+                                   alpha=float(phys["alpha"]), beta=float(phys["beta"]))
+        stride = int(round(self.dt / self.nonlinear_dt))
+        out = []
+        for log, (_, T) in zip(self.logs, self.inputs):
+            tr = nl.run(log, T * self.dt, initial="equilibrium")
+            rate = np.gradient(tr.markers, self.nonlinear_dt, axis=0)
+            out.append((tr.markers[::stride][:T + 1], rate[::stride][:T + 1]))
+        self.nonlinear_seconds += time.perf_counter() - t0
+        return out
+
+    def nonlinear(self, phys: dict) -> list:
+        """"corrected": per recording (nonlinear markers, their rates) on the step grid, as :meth:`__call__`
+        returns them (for the defect and for the nonlinear model's Jacobian in the standard errors)."""
+        return [(jnp.asarray(Y), jnp.asarray(Yd)) for Y, Yd in self.nonlinear_markers(phys)]
 
 
 def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_offset: float, frame: str):
@@ -458,6 +524,11 @@ class WhitenedLoss:
 
     def __call__(self, phi, V=None):
         return self.problem.loss_mm2(self.to_theta(phi), V) / self.L0
+
+    def inside_bounds(self, phi):
+        """phi moved to where its theta is clipped to the bounds (same loss; the gradient there not zero)."""
+        th = np.asarray(self.to_theta(phi))
+        return jnp.asarray(np.linalg.solve(np.asarray(self.S), th - np.asarray(self.th_start)))
 
     def parameters(self, phi) -> dict:
         """alpha, beta, E (floats) at ``phi``."""

@@ -367,7 +367,9 @@ class NonlinearRollout:
 
         def check_step(a1, done):
             if not bool(done):
-                raise SoftjaxError(f"nonlinear rollout step did not converge in {max_iter} modified-Newton iterations")
+                raise SoftjaxError(f"nonlinear rollout step did not converge in {max_iter} modified-Newton iterations "
+                                   "(its iteration matrix is the tangent at rest: large motions need the host "
+                                   "NonlinearSimulator; to identify from them use simulator='corrected')")
             return np.asarray(a1)
 
         @jax.custom_vjp

@@ -53,6 +53,38 @@ def hollow_cube(n=4, h=0.01) -> sj.MeshTet:
     return sj.MeshTet(pts, tets, triangles={"cavity": tri, "bottom": bottom}, source="hollow_cube")
 
 
+def write_gmsh(path, points, blocks):
+    """gmsh 2.2 file with physical groups: blocks = [(cell type, connectivity, group name)], as a mesher writes."""
+    import meshio
+
+    cells, phys, field = [], [], {}
+    for k, (kind, data, name) in enumerate(blocks):
+        cells.append((kind, data))
+        phys.append(np.full(len(data), k + 1))
+        field[name] = np.array([k + 1, 3 if kind.startswith("tetra") else 2])
+    m = meshio.Mesh(points, cells, cell_data={"gmsh:physical": phys, "gmsh:geometrical": phys}, field_data=field)
+    meshio.write(path, m, file_format="gmsh22", binary=False)
+    return path
+
+
+def write_cube_robot(directory, element: str = "P1", extra: str = "", *, young_modulus: float = 1e5,
+                     max_pressure: float = 5e3) -> Path:
+    """The hollow cube (mm, gmsh file) as a robot: base "bottom" fixed, one actuator "c" on the cavity, a marker
+    "tip" on the top face; ``extra`` TOML appended (more markers, damping, gravity). Returns the TOML's path."""
+    mesh = hollow_cube()
+    directory = Path(directory)
+    write_gmsh(directory / "cube.msh", mesh.points * 1e3, [("tetra", mesh.tets, "body")]
+               + [("triangle", t, name) for name, t in mesh.triangles.items()])
+    path = directory / "cube.toml"
+    path.write_text(
+        f'[mesh]\nfile = "cube.msh"\nunits = "mm"\nelement = "{element}"\n'
+        f'[material]\nyoung_modulus = {young_modulus!r}\npoisson_ratio = 0.4\ndensity = 1070.0\n'
+        '[boundary]\nfixed = "bottom"\n'
+        f'[[actuator]]\nname = "c"\nsurface = "cavity"\nmax_pressure = {max_pressure!r}\n'
+        '[[marker]]\nname = "tip"\nposition = [0.02, 0.02, 0.04]\n' + extra)
+    return path
+
+
 @pytest.fixture(scope="session")
 def arm_robot():
     path = MESHES / "arm_coarse.toml"

@@ -21,7 +21,8 @@ from conftest import MESHES, box_mesh
 MAT = sj.Material(1e5, 0.45, 1070.0)
 
 
-@pytest.fixture(scope="module", params=["P1", "P2"])
+# P2 in the slow run only (its full-order LMI alone was 41 s of the default run, 2026-12-19)
+@pytest.fixture(scope="module", params=["P1", pytest.param("P2", marks=pytest.mark.slow)])
 def small(request):
     """Cantilever of 36 (P1: 3 cubes) or 54 (P2: 1 cube) free DOFs with 3 synthetic actuators (random H) and a
     Galerkin ROM on a random basis (r = 6): strong coupling to the neglected states, small enough for dense 2n x 2n

@@ -16,7 +16,7 @@ import softjax as sj
 from softjax.elements import P1, P2, tet_rule, triangle_rule
 from softjax.errors import MeshError
 
-from conftest import ROOT, box_mesh, hollow_cube
+from conftest import ROOT, box_mesh, hollow_cube, write_cube_robot, write_gmsh
 
 sys.path.insert(0, str(ROOT / "bench"))
 
@@ -315,20 +315,6 @@ def test_p2_equilibrium_gradient_check():
     check_grads(f, (1.0, 3.0), order=1, modes=("rev",), eps=1e-4, rtol=2e-4, atol=1e-7)
 
 
-def _write_gmsh(path, points, blocks):
-    """gmsh 2.2 file with physical groups: blocks = [(cell type, connectivity, group name)], as a mesher writes."""
-    import meshio
-
-    cells, phys, field = [], [], {}
-    for k, (kind, data, name) in enumerate(blocks):
-        cells.append((kind, data))
-        phys.append(np.full(len(data), k + 1))
-        field[name] = np.array([k + 1, 3 if kind.startswith("tetra") else 2])
-    m = meshio.Mesh(points, cells, cell_data={"gmsh:physical": phys, "gmsh:geometrical": phys}, field_data=field)
-    meshio.write(path, m, file_format="gmsh22", binary=False)
-    return path
-
-
 def _write_tetra10(path, qmesh):
     """The quadratic mesh with tetra10 cells and triangle6 groups, nodes shuffled (the loader renumbers)."""
     n = qmesh.n_nodes
@@ -337,7 +323,7 @@ def _write_tetra10(path, qmesh):
     inv[perm] = np.arange(n)
     blocks = [("tetra10", inv[qmesh.tets10], "body")]
     blocks += [("triangle6", inv[qmesh.surface_nodes(t)], name) for name, t in qmesh.triangles.items()]
-    return _write_gmsh(path, qmesh.points[perm], blocks)
+    return write_gmsh(path, qmesh.points[perm], blocks)
 
 
 def test_tetra10_file_gives_the_same_model_as_the_p1_mesh_plus_midpoints(tmp_path):
@@ -380,7 +366,7 @@ def test_p2_bad_inputs_one_line_errors(tmp_path):
     with pytest.raises(MeshError, match="not found"):
         q.group_nodes("nope")
 
-    mixed = _write_gmsh(tmp_path / "mixed.msh", q.points, [("tetra", q.tets[:3], "a"), ("tetra10", q.tets10[3:], "b")])
+    mixed = write_gmsh(tmp_path / "mixed.msh", q.points, [("tetra", q.tets[:3], "a"), ("tetra10", q.tets10[3:], "b")])
     with pytest.raises(MeshError, match="mixes 4-node and 10-node"):
         sj.load_mesh(mixed)
 
@@ -394,14 +380,7 @@ def test_p2_robot_equilibrium_cli_and_vtu(tmp_path):
     import meshio
 
     mesh = hollow_cube()
-    _write_gmsh(tmp_path / "cube.msh", mesh.points * 1e3, [("tetra", mesh.tets, "body")]
-                + [("triangle", t, name) for name, t in mesh.triangles.items()])
-    (tmp_path / "cube.toml").write_text(
-        '[mesh]\nfile = "cube.msh"\nunits = "mm"\nelement = "P2"\n'
-        '[material]\nyoung_modulus = 1e5\npoisson_ratio = 0.4\ndensity = 1070.0\n'
-        '[boundary]\nfixed = "bottom"\n'
-        '[[actuator]]\nname = "c"\nsurface = "cavity"\nmax_pressure = 5e3\n'
-        '[[marker]]\nname = "tip"\nposition = [0.02, 0.02, 0.04]\n')
+    write_cube_robot(tmp_path, "P2")
     exe = ROOT / ".venv" / "bin" / "softjax"
     cmd = [str(exe) if exe.exists() else "softjax", "equilibrium", str(tmp_path / "cube.toml"), "--json",
            "--pressure", "c=3kPa", "--out", str(tmp_path / "eq.vtu")]
@@ -430,6 +409,7 @@ def cube_p2():
     return robot, sj.FEModel.from_robot(robot, mesh)
 
 
+@pytest.mark.slow  # 57 s of the default run (2026-12-19); P2 equilibrium, IFT gradient and control stay in it
 def test_p2_linearization_export_modes_and_rollouts(cube_p2, tmp_path):
     """The downstream stages on a P2 model: export (element, vertex_nodes, cells), modes and their modal damping,
     linear and nonlinear rollouts against the host simulators, and their gradients against finite differences."""

@@ -91,6 +91,7 @@ def test_workspace_converges_and_curls_by_centimetres(arm):
         assert eq.converged and np.min(np.asarray(model.element_jacobians(u))) > 0
 
 
+@pytest.mark.slow  # 94 s of the default run (2026-12-19); the one-line divergence error is also tested on small meshes
 def test_load_beyond_the_limit_fails_loudly(arm):
     """Three times max_pressure on one cavity balloons it past its limit point: a ConvergenceError that names
     the load reached, in kPa, and the cavity's volume there, within a bounded time; the last good state kept."""

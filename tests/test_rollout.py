@@ -163,6 +163,7 @@ def test_reduced_rollout_gradients_match_finite_differences(setup, reduced):
         assert abs(float(g[i]) - fd) <= 1e-3 * abs(fd), (name, float(g[i]), fd)
 
 
+@pytest.mark.slow  # 38 s of the default run (2026-12-19); the default adjoint is checked against differences
 def test_stored_and_checkpointed_adjoints_agree(setup, arm_model):
     """The hand-written reverse sweep (default) and JAX's autodiff of the checkpointed scan give the same gradient."""
     ro, sched, Z = setup
