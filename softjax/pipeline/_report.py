@@ -39,9 +39,8 @@ def _identification_sentence(idr) -> str:
     far = [k for k in ("alpha", "beta", "young_modulus") if k in fit and fit["std"].get(k)
            and np.isfinite(fit["std"][k]) and abs(fit[k] - idr["hidden"][k]) > 3 * fit["std"][k]]
     if far:
-        why = ("the linearization about rest" if fit.get("simulator", "reduced") == "reduced" else
-               "the fit's nonlinear time step or the fixed point's tolerance")
-        text += f" {', '.join(far)} lies more than 3 std from the truth: a model error ({why}) rather than noise."
+        text += (f" {', '.join(far)} lies more than 3 std from the truth: a model error (the linearization about "
+                 "rest) rather than noise.")
     return text
 
 
@@ -221,36 +220,18 @@ def _circle(m) -> list:
     ]
 
 
-def _design_lines(idr) -> list:
-    """What was recorded: the designed schedule, its predicted sigma and alpha-beta correlation vs plain steps."""
-    d = idr["design"]
-    pr, st = d["predicted"], d["step_baseline"]
-
-    def sig(p):
-        return ", ".join(f"{k} {100 * v:.2g} %" for k, v in p["std"].items())
-
-    return [f"Recorded schedule: `design-experiment` at {100 * d['amplitude_fraction']:.0f} % of max_pressure "
-            f"proposes {d['schedule']} (predicted σ by the linearized model: {sig(pr)}; corr α,β "
-            f"{pr['correlation'].get('alpha,beta', float('nan')):+.3f}) against plain steps of the same length "
-            f"({sig(st)}; corr α,β {st['correlation'].get('alpha,beta', float('nan')):+.3f}). Largest marker "
-            f"excursion in the recording: {idr['max_marker_excursion_m'] * 1e3:.1f} mm (large motion: the "
-            "linearization about rest is biased there).", ""]
-
-
 def _identification(m) -> list:
     """The identification demo: fitted against hidden parameters, and both controllers on the hidden arm."""
     idr = m["identification"]
     fit = idr["fit"]
     return [
         "## Identification demo", "",
-        *(_design_lines(idr) if "design" in idr else []),
-        "A synthetic 120 Hz recording (0.2 mm noise, gaps) of an arm whose parameters are hidden from the fit, made by "
-        "the full-order nonlinear model, in a mocap frame rotated and shifted against the model's and with the "
-        "pressure log's clock offset, as a real session: the fit (L-BFGS through the differentiable reduced model "
-        "plus the nonlinear model's defect, re-simulated each round until the parameters stop moving: "
-        f"{len(fit.get('basis_rounds', []))} rounds; from the nominal TOML values) estimates "
-        + ", ".join(k for k in ("alpha", "beta", "young_modulus") if k in fit.get("std", {}))
-        + " together with the frame and the clock offset.",
+        "A synthetic 120 Hz recording (0.2 mm noise, gaps) of an arm whose parameters are hidden from the fit "
+        "(pressure steps at a moderate fraction of max_pressure, where the linearization about rest that the fit "
+        "uses is accurate), in a mocap frame rotated and shifted against the model's and with the pressure log's "
+        "clock offset, as a real session: the fit (L-BFGS through the differentiable reduced model, from the "
+        "nominal TOML values) estimates beta and E together with the frame and the clock offset; alpha is held (a "
+        "single multi-step recording does not separate alpha from beta).",
         "", "| | nominal (start) | hidden truth | identified ± std | error / std |", "|---|---|---|---|---|",
         *[f"| {k} | {idr['nominal'][k]:.4g} | {idr['hidden'][k]:.4g} | "
           + (f"{fit[k]:.4g} ± {fit['std'][k]:.2g} | {(fit[k] - idr['hidden'][k]) / fit['std'][k]:+.1f}"
