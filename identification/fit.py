@@ -78,7 +78,7 @@ class FitResult:
     timings: dict = dataclasses.field(default_factory=dict)  # seconds per phase
     at_bounds: list = dataclasses.field(default_factory=list)  # parameters that ended on a bound (not converged)
     presearch: list = dataclasses.field(default_factory=list)  # (E, rms of the frame/offset fit) of the E grid
-    # "corrected": the Fisher standard errors of the nonlinear and of the reduced model (std is their sandwich)
+    # "corrected": the reduced model's Fisher standard errors (std: the nonlinear model's)
     std_details: dict = dataclasses.field(default_factory=dict)
     # per recording (F, k, 3) model frame
     simulated: list[Float[np.ndarray, "F k 3"]] = dataclasses.field(default_factory=list, repr=False)
@@ -186,10 +186,11 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     rebuilt at the estimate after each round until the parameters move by less than ``round_rtol``), "linear"
     (full-order linearized model, ``integrator`` with step ``dt``), "nonlinear" (full-order eq. 1, differentiated
     through its modified-Newton steps: small and moderate motions) or "corrected" (large motions: the reduced
-    model plus the defect of the full-order nonlinear model at the previous round's estimate, simulated on the
-    host at ``nonlinear_dt``, default dt / 4; rounds until the parameters move by less than ``round_rtol``, a fixed
-    point that is the nonlinear model's unbiased estimate; see :class:`~identification.problem.Simulation`).
-    ``max_rounds`` / ``round_rtol`` default to 4 / 1e-3, for "corrected" to 12 / 1e-4.
+    model plus the first-order defect of the full-order nonlinear model at a correction point, simulated on the
+    host at ``nonlinear_dt``, default dt / 4; trust-region rounds until an accepted step moves the parameters by
+    less than ``round_rtol``: the nonlinear model's own least-squares estimate and Fisher covariance; see
+    :class:`~identification.problem.Simulation` and :mod:`identification.optimize`).
+    ``max_rounds`` / ``round_rtol`` default to 4 / 1e-3, for "corrected" to 15 / 1e-4.
     """
     t_start = time.perf_counter()
     lap = _Laps(t_start)
@@ -208,10 +209,10 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     offs = time_offsets(time_offset, len(recordings))
     recs = check_recordings(model, recordings, offs, max_offset)
     corrected = simulator == "corrected"
-    max_rounds = (12 if corrected else 4) if max_rounds is None else max_rounds
+    max_rounds = (15 if corrected else 4) if max_rounds is None else max_rounds
     round_rtol = (1e-4 if corrected else 1e-3) if round_rtol is None else round_rtol
     sim = Simulation(model, recs, offs, p0, simulator=simulator, dt=dt, integrator=integrator, n_modes=n_modes,
-                     max_offset=max_offset, nonlinear_dt=nonlinear_dt)
+                     max_offset=max_offset, nonlinear_dt=nonlinear_dt, fit=fit)
     lap("setup (reduced basis)" if sim.reduced else "setup")
 
     # ---- starting values: E from a coarse grid (when fitted), then frame and offset per recording
@@ -275,6 +276,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                      seconds=time.perf_counter() - t_start, initial={k: p_user[k] for k in PARAMETERS},
                      presearch=presearch, simulator=simulator, rounds=run.rounds, reduction_check_m=reduction_check,
                      timings=dict(lap.timings, **({"nonlinear simulations (within the phases)":
-                                                   sim.nonlinear_seconds} if corrected else {})),
+                                                   sim.nonlinear_seconds,
+                                                   "nonlinear simulations (count)": sim.nonlinear_runs}
+                                                  if corrected else {})),
                      at_bounds=run.at_bounds, std_details=std_details, simulated=sims, measured=meas_reg,
                      times=[np.asarray(d.times) for d in problem.observed])

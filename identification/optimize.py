@@ -1,8 +1,10 @@
 """The optimizer of the fit: optax L-BFGS directions (``scale_by_lbfgs``) with a weak-Wolfe line search in Python on
 one compiled value_and_grad (default), or optax Adam; stopping on the gradient or a stalled loss; rounds of the
-reduced model (the basis rebuilt at the estimate until the parameters settle); checkpoint and resume.
+reduced model (the basis rebuilt at the estimate until the parameters settle); for "corrected" the rounds are a
+trust-region method on the nonlinear model (each round minimises the first-order surrogate inside a box about its
+correction point; the nonlinear loss decides whether the step is taken); checkpoint and resume.
 
-Checkpoint file: a pickle of {"signature", "theta", "state", "history", "it", "round", "basis_at"}, written
+Checkpoint file: a pickle of {"signature", "theta", "state", "history", "it", "round", "basis_at", "trust"}, written
 atomically after every iteration and round; a rerun of the same fit (same recordings and settings:
 :func:`signature`) resumes from it, any other ignores it.
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import logging
 import pickle
 import time
 from pathlib import Path
@@ -23,8 +26,10 @@ from tqdm import tqdm
 
 from softjax.errors import SoftjaxError
 
-__all__ = ["NoDecrease", "signature", "Checkpoint", "Descent", "Stopping", "OptimizerRun", "optimize",
-           "anderson_step"]
+__all__ = ["NoDecrease", "signature", "Checkpoint", "Descent", "Stopping", "OptimizerRun", "optimize"]
+
+
+log = logging.getLogger(__name__)
 
 
 class NoDecrease(SoftjaxError):
@@ -57,8 +62,9 @@ class OptimizerRun:
     rounds: list = dataclasses.field(default_factory=list)  # per round: iterations so far, parameters at its end
     converged: bool = False
     at_bounds: list = dataclasses.field(default_factory=list)
-    # "corrected": per round (log p at the correction point, log p at the round's optimum) of the fitted parameters
-    fixed_point: list = dataclasses.field(default_factory=list)
+    # "corrected": the trust region: radius (log p), the correction point's phi and nonlinear loss (mm^2), and per
+    # round the step (proposed parameters, nonlinear and predicted loss, ratio, accepted)
+    trust: dict | None = None
 
 
 class Checkpoint:
@@ -88,7 +94,7 @@ class Checkpoint:
         tmp.write_bytes(pickle.dumps({"signature": self.signature, "theta": np.asarray(run.theta),
                                       "state": run.state, "history": run.history, "it": run.it,
                                       "round": run.round, "basis_at": run.basis_at,
-                                      "fixed_point": run.fixed_point}))
+                                      "trust": run.trust}))
         tmp.replace(self.path)
 
 
@@ -161,22 +167,25 @@ class Descent:
 class Stopping:
     """When the optimizer stops: ``max_iter`` iterations in all; a round ends when the gradient's max norm is
     <= ``gtol`` (1 + loss) or the relative loss change stays below ``ftol`` twice; at most ``max_rounds`` rounds,
-    done when the parameters moved by less than ``round_rtol`` over one."""
+    done when the parameters moved by less than ``round_rtol`` over one ("corrected": over an accepted step)."""
 
     max_iter: int
     gtol: float
     ftol: float
     max_rounds: int
     round_rtol: float
+    trust_radius: float = 1.0  # "corrected": the first trust region, +- in log p
 
 
 def _resume(run: OptimizerRun, saved: dict, sim) -> None:
     run.theta, run.state = jnp.asarray(saved["theta"]), saved["state"]
     run.history, run.it = saved["history"], saved["it"]
     run.round, run.basis_at = saved.get("round", 1), saved.get("basis_at")
-    run.fixed_point = saved.get("fixed_point", [])
+    run.trust = saved.get("trust")
     if sim.reduced and run.basis_at is not None:
         sim.rebuild_basis(run.basis_at)
+        if run.trust is not None:
+            _set_trust_region(sim, run)
 
 
 def _iterate_round(run: OptimizerRun, objective, descent: Descent, sim, stop: Stopping, checkpoint: Checkpoint,
@@ -189,7 +198,7 @@ def _iterate_round(run: OptimizerRun, objective, descent: Descent, sim, stop: St
         try:
             with jax.numpy_dtype_promotion("standard"):  # optax's L-BFGS mixes int32/int64 counters under x64
                 new, run.state, new_value, grad = descent.step(run.theta, run.state, sim.basis, value, grad)
-        except NoDecrease as e:  # stalled: end the fit here, reported as not converged
+        except NoDecrease as e:  # stalled: the round ends here (a reduced fit: reported as not converged)
             run.stopped = str(e)
             run.history.append({"iteration": run.it, "round": run.round, "stopped": run.stopped})
             return False
@@ -226,50 +235,108 @@ def _end_of_round(run: OptimizerRun, objective, sim, stop: Stopping, round_done:
     if not sim.reduced:
         run.converged = round_done and not run.stopped
         return True
-    corrected = getattr(sim, "corrected", False)
     ref = run.basis_at
     moved = ref is None or max(abs(cur[k] / ref[k] - 1) for k in fit) > stop.round_rtol
     if round_done and not moved:
         run.converged = True
         return True
-    # "corrected": a bound reached in an intermediate round (a defect made at poor values) is not the end
-    bounded = run.at_bounds and not (corrected and run.round < stop.max_rounds - 1)
-    if run.it >= stop.max_iter or run.round >= stop.max_rounds or bounded or run.stopped:
+    if run.it >= stop.max_iter or run.round >= stop.max_rounds or run.at_bounds or run.stopped:
         run.converged = False
         return True
-    nxt = cur
-    if corrected and ref is not None:  # the next correction point: Anderson-accelerated fixed-point iteration
-        sp = objective.problem.space
-        x = np.array([np.log(ref[k] / sp.p0[k]) for k in fit])
-        g = np.array([np.log(cur[k] / sp.p0[k]) for k in fit])
-        run.fixed_point.append((x, g))
-        x_next = np.clip(anderson_step(run.fixed_point), sp.lo[:sp.nphys], sp.hi[:sp.nphys])
-        nxt = dict(cur, **{k: float(sp.p0[k] * np.exp(x_next[i])) for i, k in enumerate(fit)})
-    run.basis_at, run.round, run.small = nxt, run.round + 1, 0
+    run.basis_at, run.round, run.small = cur, run.round + 1, 0
     return False
 
 
-def anderson_step(history, *, memory: int | None = None, max_step: float = 0.5):
-    """Next point of the fixed-point iteration x = G(x) from ``history`` [(x_i, G(x_i))] (Anderson acceleration,
-    type II, over the last ``memory`` pairs, default dim + 1): x+ = G(x_k) - (dX + dF) gamma with gamma the least-
-    squares solution of dF gamma = f_k, f = G(x) - x. For a linear map it is exact after dim + 1 steps (the
-    correction's slow contraction, J_red^T J_nl far from J_red^T J_red on large motions, needs it). Falls back to
-    the plain step G(x_k) when the accelerated one moves more than ``max_step`` from it (log units)."""
-    xs = np.array([h[0] for h in history])
-    gs = np.array([h[1] for h in history])
-    m = xs.shape[1] + 1 if memory is None else memory
-    xs, gs = xs[-(m + 1):], gs[-(m + 1):]
-    plain = gs[-1]
-    if len(xs) < 2:
-        return plain
-    fs = gs - xs
-    dF = np.diff(fs, axis=0).T
-    dX = np.diff(xs, axis=0).T
-    gamma = np.linalg.lstsq(dF, fs[-1], rcond=1e-10)[0]
-    step = plain - (dX + dF) @ gamma
-    if not np.all(np.isfinite(step)) or np.max(np.abs(step - plain)) > max_step:
-        return plain
-    return step
+def _set_trust_region(sim, run: OptimizerRun) -> None:
+    """The box of the next round: +- the trust radius (log p) about the correction point ``run.basis_at``."""
+    a = np.log(np.asarray([run.basis_at[k] for k in sim.fit]))
+    r = run.trust["radius"]
+    sim.basis = sim.basis._replace(lo=jnp.asarray(a - r), hi=jnp.asarray(a + r))
+
+
+def start_trust_region(run: OptimizerRun, objective, sim, stop: Stopping) -> None:
+    """"corrected": the first correction point at the start (phi = 0, nonlinear simulations there) and the first
+    trust region about it (the plain reduced fit's optimum is biased on large motions, often further from the
+    truth than the start: measured on the cube and the arm)."""
+    cur = objective.parameters(run.theta)
+    sim.correct_at(cur)
+    th = objective.to_theta(run.theta)
+    actual = float(objective.problem.loss_of_jit(sim.jitted(cur, sim.basis), th))
+    run.trust = {"radius": stop.trust_radius, "phi": np.asarray(run.theta), "loss": actual, "steps": []}
+    run.basis_at = cur
+    run.rounds.append({"round": 0, "iterations": run.it, **{k: cur[k] for k in objective.problem.space.fit},
+                       "nonlinear_loss_mm2": actual, "accepted": True})
+    log.info("correction at the start: nonlinear loss %.6g mm^2", actual)
+    _set_trust_region(sim, run)
+
+
+def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, round_done: bool) -> bool:
+    """"corrected": the trust-region step at the end of a round; whether the fit is over.
+
+    The first correction point is the start (:func:`start_trust_region`). Each round minimises the surrogate
+    (equal to the nonlinear model in value and slope at the correction point) within the box; one
+    nonlinear simulation at the proposed point gives the actual loss: accepted when it decreases (the correction
+    rebuilt there, one simulation per parameter more; the radius doubled when the prediction held, rho > 0.75, at
+    the box, halved when rho < 0.25), otherwise rejected (the radius cut to a quarter of the step, the round repeated
+    from the correction point). Converged: a proposed step that moves every parameter by less than ``round_rtol``
+    (the nonlinear model's stationary point, J_nl^T r = 0; the estimate is the proposed point if accepted, else the
+    correction point)."""
+    problem = objective.problem
+    fit = problem.space.fit
+    if run.stopped:  # a line search without decrease ends the round (near the surrogate's optimum), not the fit
+        run.stopped, round_done = "", True
+    run.theta = objective.inside_bounds(run.theta)  # where its theta is (the clipped loss is flat outside the box)
+    th = objective.to_theta(run.theta)
+    cur = objective.parameters(run.theta)
+    loss = problem.loss_of_jit
+    predicted = float(loss(sim.jitted(cur, sim.basis), th))
+    run.at_bounds = objective.at_bounds(run.theta)
+    entry = {"round": run.round, "iterations": run.it, **{k: cur[k] for k in fit}}
+    tr = run.trust
+    ref = run.basis_at
+    base = sim.nonlinear(cur)
+    actual = float(loss(base, th))
+    step = max(abs(np.log(cur[k] / ref[k])) for k in fit)
+    moved = max(abs(cur[k] / ref[k] - 1) for k in fit)
+    pred_dec, act_dec = tr["loss"] - predicted, tr["loss"] - actual
+    rho = act_dec / pred_dec if pred_dec > 0 else (1.0 if act_dec >= 0 else -np.inf)
+    accepted = actual <= tr["loss"]
+    tr["steps"].append({"round": run.round, **{k: cur[k] for k in fit}, "nonlinear_loss_mm2": actual,
+                        "predicted_loss_mm2": predicted, "rho": float(rho), "accepted": bool(accepted)})
+    run.rounds.append(dict(entry, nonlinear_loss_mm2=actual, accepted=bool(accepted)))
+    log.info("round %d: %s, nonlinear loss %.6g mm^2 (predicted %.6g, at the point %.6g), rho %.3g, %s; "
+             "radius %.3g", run.round, ", ".join(f"{k} {cur[k]:.6g}" for k in fit), actual, predicted, tr["loss"],
+             rho, "accepted" if accepted else "rejected", tr["radius"])
+    if moved <= stop.round_rtol:  # the surrogate's optimum is at the correction point: converged
+        if accepted:
+            sim.correct_at(cur, base, jacobian=False)  # the reported model: the nonlinear one at the estimate
+            run.basis_at = cur
+            tr.update(loss=actual, phi=np.asarray(run.theta))
+        else:  # a step below the tolerance rejected by the loss's round-off: the estimate is the point itself
+            run.theta = jnp.asarray(tr["phi"])
+            run.at_bounds = objective.at_bounds(run.theta)
+        run.converged = round_done and not run.at_bounds
+        return True
+    if accepted:
+        sim.correct_at(cur, base)
+        if rho > 0.75 and step > 0.9 * tr["radius"]:
+            tr["radius"] *= 2.0
+        elif rho < 0.25:
+            tr["radius"] *= 0.5
+        run.basis_at = cur
+        tr.update(loss=actual, phi=np.asarray(run.theta))
+    else:
+        tr["radius"] = 0.25 * min(tr["radius"], step)
+        run.theta = jnp.asarray(tr["phi"])
+        if tr["radius"] < stop.round_rtol:
+            run.stopped = (f"trust region collapsed (radius {tr['radius']:.2g} in log p): the surrogate "
+                           "predicts no decrease the nonlinear model confirms")
+    if run.it >= stop.max_iter or run.round >= stop.max_rounds or run.stopped:
+        run.converged = False
+        return True
+    _set_trust_region(sim, run)
+    run.round, run.small = run.round + 1, 0
+    return False
 
 
 def optimize(objective, descent: Descent, sim, stop: Stopping, checkpoint: Checkpoint, *, progress: bool,
@@ -282,15 +349,18 @@ def optimize(objective, descent: Descent, sim, stop: Stopping, checkpoint: Check
     if saved is not None:
         _resume(run, saved, sim)
     bar = tqdm(total=stop.max_iter, initial=run.it, desc="identify", unit="it", leave=False) if progress else None
+    corrected = getattr(sim, "corrected", False)
+    if corrected and run.trust is None:
+        start_trust_region(run, objective, sim, stop)
+        checkpoint.save(run)
     while True:
         round_done = _iterate_round(run, objective, descent, sim, stop, checkpoint, bar, t_start)
-        if _end_of_round(run, objective, sim, stop, round_done):
+        end = _end_of_corrected_round if corrected else _end_of_round
+        if end(run, objective, sim, stop, round_done):
             break
-        # next round: the reduced basis (and correction) at the next point, a fresh L-BFGS memory
-        sim.rebuild_basis(run.basis_at)
-        if getattr(sim, "corrected", False):  # back inside the bounds (the clipped loss is flat outside them)
-            run.theta = objective.inside_bounds(run.theta)
-        run.state = descent.fresh_state(run.theta)
+        if not corrected:  # next round: the reduced basis at the estimate
+            sim.rebuild_basis(run.basis_at)
+        run.state = descent.fresh_state(run.theta)  # a fresh L-BFGS memory
         checkpoint.save(run)
     if bar is not None:
         bar.close()

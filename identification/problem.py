@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +28,7 @@ from .recordings import MarkerRecording
 from .registration import estimate_frame_and_offset, kabsch, rotation_matrix, rotation_vector
 
 __all__ = ["PARAMETERS", "SIMULATORS", "Recording", "parse_parameters", "starting_values", "parameter_bounds", "time_offsets",
-           "check_recordings", "rollout_params", "marker_positions_at", "Simulation", "presearch_young_modulus",
+           "check_recordings", "rollout_params", "marker_positions_at", "Corrected", "Simulation", "presearch_young_modulus",
            "Observed", "InitialRegistration", "initial_registration", "ParameterSpace", "Problem", "WhitenedLoss"]
 
 PARAMETERS = ("alpha", "beta", "young_modulus")
@@ -126,25 +127,40 @@ def marker_positions_at(Y, Yd, times, dt, T):
 SIMULATORS = ("reduced", "corrected", "linear", "nonlinear")
 
 
+class Corrected(NamedTuple):
+    """The "corrected" simulator's basis: the reduced basis ``V``, per recording the defect of the nonlinear model
+    at the correction point (markers ``c``, rates ``cd``, each (T+1, k, 3)) and its first-order change with the
+    fitted parameters (``D``, ``Dd``: (T+1, k, 3, p) per unit log p), the point (``anchor``: log p of the fitted
+    parameters) and the trust region of the current round (``lo``, ``hi``: bounds on log p)."""
+
+    V: Array
+    defects: list
+    anchor: Array
+    lo: Array
+    hi: Array
+
+
 class Simulation:
     """The model's markers under each recording's pressure log, on the step grid t_k = k dt.
 
     ``simulator``: "reduced" (:class:`softjax.ReducedRollout` about the starting values ``p0``, the step averages of
     the log held over each step; the basis ``basis`` is rebuilt between rounds), "corrected" (the reduced model plus
-    a nonlinear defect correction, below), "linear" or "nonlinear" (full order, the log sampled at the steps).
+    a first-order nonlinear correction, below), "linear" or "nonlinear" (full order, the log sampled at the steps).
     Calling it with a dict of alpha, beta, E returns per recording (markers (T+1, k, 3), marker velocities or None);
     :attr:`jitted` is the compiled call.
 
-    "corrected" (large motions): y(theta) = y_red(theta) + c, with the defect c = y_nl(theta_k) - y_red(theta_k) of
-    the full-order nonlinear model (:class:`softjax.NonlinearSimulator`, step ``nonlinear_dt``) at the point
-    theta_k the fit's rounds choose (none in the first round: a plain reduced fit; then its optimum; then
-    Anderson-accelerated fixed-point steps), recomputed with the basis between rounds. At the fixed point theta* the model
-    equals y_nl(theta*) and the surrogate's gradient vanishes: J_red^T (y_meas - y_nl(theta*)) = 0, whose solution is
-    unbiased to first order in the noise (the estimate's covariance is the sandwich of J_red and J_nl,
-    :func:`identification.uncertainty.standard_errors`). The basis then is the pair (V, [c per recording])."""
+    "corrected" (large motions): y(theta) = y_red(theta) + c + D (log p - log p_k), with the defect c = y_nl(theta_k)
+    - y_red(theta_k) of the full-order nonlinear model (:class:`softjax.NonlinearSimulator`, step ``nonlinear_dt``)
+    at the correction point theta_k and D its forward-difference derivative in log p of the fitted parameters
+    ``fit`` (one more nonlinear simulation each): the surrogate equals the nonlinear model in value and first
+    derivatives at theta_k (first-order model management), so a fit whose rounds (a trust region, see
+    :mod:`identification.optimize`) settle at theta* minimises the nonlinear model's own least squares, J_nl^T r =
+    0, and its Gauss-Newton covariance is the nonlinear model's Fisher matrix. The basis then is a
+    :class:`Corrected`."""
 
     def __init__(self, model, recs, offsets, p0: dict, *, simulator: str, dt: float, integrator: str,
-                 n_modes: int, max_offset: float, nonlinear_dt: float | None = None):
+                 n_modes: int, max_offset: float, nonlinear_dt: float | None = None, fit=PARAMETERS,
+                 fd_step: float = 3e-3):
         if simulator not in SIMULATORS:
             raise SoftjaxError(f"unknown simulator {simulator!r} ({', '.join(SIMULATORS)})")
         self.model = model
@@ -152,6 +168,8 @@ class Simulation:
         self.dt = dt
         self.n_modes = n_modes
         self.integrator = integrator
+        self.fit = tuple(fit)
+        self.fd_step = float(fd_step)
         self.corrected = simulator == "corrected"
         self.reduced = simulator in ("reduced", "corrected")
         self.logs = [r.pressures for r in recs]
@@ -161,6 +179,7 @@ class Simulation:
             if not (self.nonlinear_dt > 0 and abs(ratio - round(ratio)) < 1e-9):
                 raise SoftjaxError(f"nonlinear_dt = {nonlinear_dt!r} s must divide the fit's dt = {dt} s")
         self.nonlinear_seconds = 0.0  # time spent in the nonlinear simulations of the correction
+        self.nonlinear_runs = 0  # nonlinear simulations (of all recordings) so far
         if self.reduced:
             self.rollout = ReducedRollout(model, dt, reference=rollout_params(self.robot, p0), n_modes=n_modes)
         else:
@@ -179,8 +198,10 @@ class Simulation:
             self.inputs.append((jnp.asarray(Z), T))
         self.basis = self.rollout.V if self.reduced else None  # the current reduced basis (rebuilt between rounds)
         if self.corrected:  # no correction until the first nonlinear simulation (the E grid uses y_red only)
-            k = len(model.marker_names)
-            self.basis = (self.basis, [(jnp.zeros((T + 1, k, 3)),) * 2 for _, T in self.inputs])
+            k, p = len(model.marker_names), len(self.fit)
+            zero = [(jnp.zeros((T + 1, k, 3)),) * 2 + (jnp.zeros((T + 1, k, 3, p)),) * 2 for _, T in self.inputs]
+            self.basis = Corrected(self.basis, zero, jnp.zeros(p), jnp.full(p, -jnp.inf), jnp.full(p, jnp.inf))
+            self._reduced_jit = jax.jit(self._reduced)
         self.jitted = jax.jit(self.__call__)
 
     @property
@@ -188,16 +209,20 @@ class Simulation:
         """Per recording the number of steps T of its simulation."""
         return [T for _, T in self.inputs]
 
+    def _reduced(self, phys: dict, V):
+        p = rollout_params(self.robot, phys)
+        return [self.rollout(p, Z, rates=True, basis=V) for Z, _ in self.inputs]
+
     def __call__(self, phys: dict, V=None):
         """Per recording (markers on the step grid, marker velocities or None)."""
         p = rollout_params(self.robot, phys)
         V = self.basis if V is None else V
         if self.corrected:
-            V, C = V
+            dx = jnp.log(jnp.stack([jnp.asarray(phys[k], jnp.float64) for k in self.fit])) - V.anchor
             out = []
-            for (Z, _), (c, cd) in zip(self.inputs, C):
-                Y, Yd = self.rollout(p, Z, rates=True, basis=V)
-                out.append((Y + c, Yd + cd))
+            for (Z, _), (c, cd, D, Dd) in zip(self.inputs, V.defects):
+                Y, Yd = self.rollout(p, Z, rates=True, basis=V.V)
+                out.append((Y + c + D @ dx, Yd + cd + Dd @ dx))
             return out
         if self.reduced:
             return [self.rollout(p, Z, rates=True, basis=V) for Z, _ in self.inputs]
@@ -205,25 +230,47 @@ class Simulation:
 
     def basis_at(self, phys: dict, n_modes: int | None = None):
         """The reduced basis of the linearization at ``phys`` (with ``n_modes`` modes, default the fit's); for
-        "corrected" paired with the current correction."""
+        "corrected" with the current correction."""
         n_saved = self.rollout.n_modes
         self.rollout.n_modes = n_saved if n_modes is None else n_modes
         try:
             V = jnp.asarray(self.rollout.basis_at(rollout_params(self.robot, phys)))
         finally:
             self.rollout.n_modes = n_saved
-        return (V, self.basis[1]) if self.corrected else V
+        return self.basis._replace(V=V) if self.corrected else V
 
     def rebuild_basis(self, phys: dict) -> None:
-        """Reduced model: the basis at the estimate ``phys`` for the next round; "corrected": also the defect
-        y_nl - y_red there (one nonlinear simulation per recording)."""
-        self.basis = self.basis_at(phys)
+        """Reduced model: the basis at the estimate ``phys`` for the next round; "corrected": also the
+        first-order correction there (:meth:`correct_at`)."""
         if self.corrected:
-            V = self.basis[0]
-            Ys_red = jax.jit(lambda ph, V: [self.rollout(rollout_params(self.robot, ph), Z, rates=True, basis=V)
-                                            for Z, _ in self.inputs])(phys, V)
-            C = [(Y_nl - Y, Yd_nl - Yd) for (Y_nl, Yd_nl), (Y, Yd) in zip(self.nonlinear(phys), Ys_red)]
-            self.basis = (V, C)
+            self.correct_at(phys)
+        else:
+            self.basis = self.basis_at(phys)
+
+    def correct_at(self, phys: dict, base: list | None = None, *, jacobian: bool = True) -> None:
+        """"corrected": the basis and the nonlinear correction at ``phys``: the defect from the nonlinear
+        simulation ``base`` (:meth:`nonlinear` at ``phys``; simulated when None) and, with ``jacobian``, its
+        derivative by forward differences (step ``fd_step`` in log p, one nonlinear simulation per fitted
+        parameter); without, the previous derivative is kept. The trust region is kept."""
+        phys = {k: float(v) for k, v in phys.items()}
+        V = self.basis_at(phys).V
+        red = self._reduced_jit(phys, V)
+        base = self.nonlinear(phys) if base is None else base
+        if jacobian:
+            h = self.fd_step
+            cols = []
+            for k in self.fit:
+                ph = dict(phys, **{k: phys[k] * float(np.exp(h))})
+                cols.append((self.nonlinear(ph), self._reduced_jit(ph, V)))
+            D = [(jnp.stack([((nl[i][0] - base[i][0]) - (rd[i][0] - red[i][0])) / h for nl, rd in cols], -1),
+                  jnp.stack([((nl[i][1] - base[i][1]) - (rd[i][1] - red[i][1])) / h for nl, rd in cols], -1))
+                 for i in range(len(self.inputs))]
+        else:
+            D = [(d[2], d[3]) for d in self.basis.defects]
+        defects = [(Yn - Yr, Ydn - Ydr, Dy, Dyd)
+                   for (Yn, Ydn), (Yr, Ydr), (Dy, Dyd) in zip(base, red, D)]
+        anchor = jnp.log(jnp.asarray([phys[k] for k in self.fit], jnp.float64))
+        self.basis = Corrected(V, defects, anchor, self.basis.lo, self.basis.hi)
 
     def nonlinear_markers(self, phys: dict) -> list:
         """Per recording the full-order nonlinear (markers, marker rates), each (T+1, k, 3), on the step grid (host
@@ -243,11 +290,12 @@ class Simulation:
             rate = np.gradient(tr.markers, self.nonlinear_dt, axis=0)
             out.append((tr.markers[::stride][:T + 1], rate[::stride][:T + 1]))
         self.nonlinear_seconds += time.perf_counter() - t0
+        self.nonlinear_runs += 1
         return out
 
     def nonlinear(self, phys: dict) -> list:
         """"corrected": per recording (nonlinear markers, their rates) on the step grid, as :meth:`__call__`
-        returns them (for the defect and for the nonlinear model's Jacobian in the standard errors)."""
+        returns them."""
         return [(jnp.asarray(Y), jnp.asarray(Yd)) for Y, Yd in self.nonlinear_markers(phys)]
 
 
@@ -257,12 +305,23 @@ def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_off
     phase error (measured: beta on its x10 bound); also the offset and frame estimates are biased by a wrong
     stiffness. So E is grid-searched over x/÷ 3 of ``p0`` (with the offset/frame estimate at each value).
 
+    "corrected": the grid is simulated by the nonlinear model (the reduced model's choice is biased on large
+    motions: measured on the arm, x1.43 of the truth where the grid held the truth); a grid value whose nonlinear
+    simulation fails is skipped.
+
     Returns (best E, its simulation, the grid as [(E, rms of the frame/offset fit)])."""
     best = None
     grid = []
     for fac in _E_FACTORS:
         trial = dict(p0, young_modulus=p0["young_modulus"] * fac)
-        out = sim.jitted(trial, sim.basis)
+        if sim.corrected:
+            try:
+                out = sim.nonlinear(trial)
+            except SoftjaxError:
+                grid.append((trial["young_modulus"], float("inf")))
+                continue
+        else:
+            out = sim.jitted(trial, sim.basis)
         Ys = [np.asarray(y) for y, _ in out]
         tot = 0.0
         for r, Y, off in zip(recs, Ys, offsets):
@@ -273,6 +332,8 @@ def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_off
         grid.append((trial["young_modulus"], float(np.sqrt(tot / len(recs)))))
         if best is None or tot < best[0]:
             best = (tot, trial["young_modulus"], out)
+    if best is None:
+        raise SoftjaxError("the nonlinear simulation failed at every value of the E grid (x/÷ 3 of the start)")
     return best[1], best[2], grid
 
 
@@ -428,6 +489,7 @@ class Problem:
         self.can_rot = registration.can_rotate
         self.dt = sim.dt
         self.n_total = registration.n_samples
+        self.loss_of_jit = jax.jit(self.loss_of)
 
     def _tau(self, i: int, th):
         """Recording ``i``'s clock offset at the full parameter vector ``th``."""
@@ -478,10 +540,23 @@ class Problem:
         """The full theta at ``th_opt`` (simulated with basis ``V``), frames at their optimum (traceable)."""
         return self.projected(self.sim(self.space.phys_of(th_opt), V), th_opt)
 
+    def clip(self, th_opt, V=None):
+        """``th_opt`` clipped to the bounds and, for "corrected", to the trust region of the basis ``V``."""
+        sp = self.space
+        th_opt = jnp.clip(th_opt, sp.lo_o, sp.hi_o)
+        if getattr(self.sim, "corrected", False):
+            V = self.sim.basis if V is None else V
+            logp0 = jnp.log(jnp.asarray([sp.p0[k] for k in sp.fit], jnp.float64))
+            th_opt = th_opt.at[:sp.nphys].set(jnp.clip(th_opt[:sp.nphys], V.lo - logp0, V.hi - logp0))
+        return th_opt
+
     def loss_mm2(self, th_opt, V=None):
         """Mean squared marker error (mm^2) at the optimizer's subvector ``th_opt`` (clipped to the bounds)."""
-        th_opt = jnp.clip(th_opt, self.space.lo_o, self.space.hi_o)  # line-search trials never leave the bounds
-        Ys = self.sim(self.space.phys_of(th_opt), V)
+        th_opt = self.clip(th_opt, V)  # line-search trials never leave the bounds
+        return self.loss_of(self.sim(self.space.phys_of(th_opt), V), th_opt)
+
+    def loss_of(self, Ys, th_opt):
+        """Mean squared marker error (mm^2) of the simulation ``Ys`` at ``th_opt`` (frames at their optimum)."""
         r = self.residuals(Ys, self.projected(Ys, th_opt))
         return jnp.sum(r**2) / self.n_total * 1e6
 
@@ -518,12 +593,12 @@ class WhitenedLoss:
         self.S = jnp.asarray(Q_h / np.sqrt(np.clip(w_h, 1e-300, None)) * np.sqrt(float(jnp.sum(r_start**2)) / 2.0))
         self.th_start = th_start
 
-    def to_theta(self, phi):
-        """The optimizer's subvector of theta at ``phi``."""
-        return jnp.clip(self.th_start + self.S @ phi, self.problem.space.lo_o, self.problem.space.hi_o)
+    def to_theta(self, phi, V=None):
+        """The optimizer's subvector of theta at ``phi`` (clipped to the bounds and the trust region of ``V``)."""
+        return self.problem.clip(self.th_start + self.S @ phi, V)
 
     def __call__(self, phi, V=None):
-        return self.problem.loss_mm2(self.to_theta(phi), V) / self.L0
+        return self.problem.loss_mm2(self.to_theta(phi, V), V) / self.L0
 
     def inside_bounds(self, phi):
         """phi moved to where its theta is clipped to the bounds (same loss; the gradient there not zero)."""

@@ -15,30 +15,24 @@ import numpy as np
 from jaxtyping import Float
 
 __all__ = ["IDENTIFIABLE_CORRELATION", "residual_jacobian", "covariance", "marginals", "correlated_pairs",
-           "sandwich_covariance", "standard_errors"]
+           "standard_errors"]
 
 IDENTIFIABLE_CORRELATION = 0.95  # |rho| above this: the pair is not separately identifiable
 
 
 def residual_jacobian(problem, theta: Float[np.ndarray, "p"], Ys, V, *, h_phys: float = 1e-3,
-                      h_geo: float = 1e-4, simulate=None) -> Float[np.ndarray, "N q"]:
+                      h_geo: float = 1e-4) -> Float[np.ndarray, "N q"]:
     """d residuals / d theta at ``theta`` (a :class:`~identification.problem.Problem`'s full parameter vector)
     over the physical parameters and the fitted geometric entries: physical columns by central differences of the
     simulation (basis ``V``), geometric columns by central differences of the residuals of the simulation ``Ys``
-    at ``theta`` (no re-simulation). ``simulate(phys) -> Ys``: another model for the physical columns, by forward
-    differences of its own simulations (one more than the parameters)."""
+    at ``theta`` (no re-simulation)."""
     sp = problem.space
     nphys = sp.nphys
     active = np.nonzero(np.concatenate([np.ones(nphys), sp.geo_mask[nphys:]]))[0]
     cols = []
-    r0 = np.asarray(problem.residuals(simulate(sp.floats_of(theta)), theta)) if simulate is not None else None
     for i in range(nphys):
         e = np.zeros_like(theta)
         e[i] = h_phys
-        if simulate is not None:
-            rp = np.asarray(problem.residuals(simulate(sp.floats_of(theta + e)), theta + e))
-            cols.append((rp - r0) / h_phys)
-            continue
         rp = np.asarray(problem.residuals(problem.sim.jitted(sp.floats_of(theta + e), V), theta + e))
         rm = np.asarray(problem.residuals(problem.sim.jitted(sp.floats_of(theta - e), V), theta - e))
         cols.append((rp - rm) / (2 * h_phys))
@@ -76,40 +70,21 @@ def correlated_pairs(names, corr: Float[np.ndarray, "n n"]) -> list[str]:
             if j > i and abs(corr[i, j]) > IDENTIFIABLE_CORRELATION]
 
 
-def sandwich_covariance(J_fit: Float[np.ndarray, "N q"], J_model: Float[np.ndarray, "N q"],
-                        r: Float[np.ndarray, "N"]) -> Float[np.ndarray, "q q"]:
-    """Covariance of the estimate solving J_fit^T r(theta) = 0 when the data follow the model with Jacobian
-    J_model: s^2 A^-1 (J_fit^T J_fit) A^-T with A = J_fit^T J_model (= :func:`covariance` when they agree)."""
-    N, P = J_fit.shape
-    s2 = float(np.sum(r ** 2) / max(N - P, 1))
-    try:
-        Ai = np.linalg.inv(J_fit.T @ J_model)
-    except np.linalg.LinAlgError:
-        return np.full((P, P), np.inf)
-    return s2 * Ai @ (J_fit.T @ J_fit) @ Ai.T
-
-
 def standard_errors(problem, theta: Float[np.ndarray, "p"], phys: dict, Ys, r: Float[np.ndarray, "N"],
                     mask: np.ndarray, V, *, details: dict | None = None) -> tuple[dict, Float[np.ndarray, "n n"]]:
     """({parameter: standard error}, correlation matrix of the fitted physical parameters) at the optimum
     ``theta`` with the residuals ``r`` of the simulation ``Ys``; ``mask`` (N / 3,) the visible samples.
 
-    With the "corrected" simulator the estimate solves J_red^T r = 0 while the data follow the nonlinear model:
-    the physical columns of J_nl are forward differences of the nonlinear simulation (one per parameter) and the
-    covariance is the sandwich (:func:`sandwich_covariance`); ``details`` (a dict) then receives the nonlinear
-    model's own Fisher standard errors ("std_fisher_nonlinear", the Cramér-Rao bound of an exact nonlinear fit)
-    and the reduced model's ("std_fisher_reduced")."""
+    With the "corrected" simulator the surrogate's derivatives at the estimate are the nonlinear model's (its
+    first-order correction), so the covariance is the nonlinear model's Fisher matrix; ``details`` (a dict) then
+    receives the reduced model's own ("std_fisher_reduced": the correction's slope left out) for comparison."""
     fit = problem.space.fit
     rows = mask.repeat(3)
     J = residual_jacobian(problem, theta, Ys, V)[rows]
-    if getattr(problem.sim, "corrected", False):
-        J_nl = residual_jacobian(problem, theta, Ys, V, h_phys=3e-3, simulate=problem.sim.nonlinear)[rows]
-        cov = sandwich_covariance(J, J_nl, r[rows])
-        if details is not None:
-            for key, JJ in (("std_fisher_nonlinear", J_nl), ("std_fisher_reduced", J)):
-                sd_k, _ = marginals(covariance(JJ, r[rows]), len(fit))
-                details[key] = {k: phys[k] * sd_k[i] for i, k in enumerate(fit)}
-    else:
-        cov = covariance(J, r[rows])
+    cov = covariance(J, r[rows])
+    if getattr(problem.sim, "corrected", False) and details is not None:
+        V_red = V._replace(defects=[(c, cd, 0 * D, 0 * Dd) for c, cd, D, Dd in V.defects])
+        sd_r, _ = marginals(covariance(residual_jacobian(problem, theta, Ys, V_red)[rows], r[rows]), len(fit))
+        details["std_fisher_reduced"] = {k: phys[k] * sd_r[i] for i, k in enumerate(fit)}
     sd, corr = marginals(cov, len(fit))
     return {k: phys[k] * sd[i] for i, k in enumerate(fit)}, corr

@@ -13,7 +13,7 @@ exists) and ``study_<mesh>.md`` (the bias table).
 
 ``spread``: the soft hollow cube of the tests (tests/conftest.py: 297 DOFs, inflated ~2x past its linear range),
 ``--n`` noise realisations of one large-motion recording, each fitted with the corrected model from the same
-start; the reported sigma (sandwich) against the standard deviation of the estimates. Writes ``spread_cube.json``
+start; the reported sigma (the nonlinear model's Fisher) against the standard deviation of the estimates. Writes ``spread_cube.json``
 (appended after each fit: a rerun resumes).
 """
 
@@ -144,24 +144,32 @@ def spread(args):
                                  initial=T.START, dt=T.DT, nonlinear_dt=T.NL_DT, progress=False, max_iter=200)
         done["fits"].append({"seed": seed, "values": res.values, "std": res.std, "converged": res.converged,
                              "rounds": len(res.rounds), "seconds": time.perf_counter() - t,
-                             "std_fisher_nonlinear": res.std_details.get("std_fisher_nonlinear")})
+                             "std_fisher_reduced": res.std_details.get("std_fisher_reduced"),
+                             "nonlinear_simulations": res.timings.get("nonlinear simulations (count)")})
         path.write_text(json.dumps(done, indent=1, default=float))
         print(seed, {k: round(res.values[k] / truth[k] - 1, 5) for k in truth}, f"{time.perf_counter() - t:.0f} s",
               flush=True)
-    fits = [f for f in done["fits"] if f["converged"]]
-    summary = {"truth": truth, "n": len(done["fits"]), "converged": len(fits)}
+    # every fit (a fit flagged not converged by a line search without decrease in its last round, which the code
+    # before 2026-12-22 counted as a failure, is included: its estimate is that round's optimum)
+    fits = done["fits"]
+    summary = {"truth": truth, "n": len(fits), "converged": sum(bool(f["converged"]) for f in fits)}
     for k in truth:
         est = np.array([f["values"][k] for f in fits])
         sig = np.array([f["std"][k] for f in fits])
         summary[k] = {"mean_error_rel": float(est.mean() / truth[k] - 1), "spread": float(est.std(ddof=1)),
                       "reported_sigma_mean": float(sig.mean()), "ratio_sigma_to_spread": float(sig.mean() / est.std(ddof=1)),
-                      "mean_error_over_sigma_of_mean": float((est.mean() - truth[k]) / (est.std(ddof=1) / np.sqrt(len(est))))}
+                      "mean_error_over_sigma_of_mean": float((est.mean() - truth[k]) / (est.std(ddof=1) / np.sqrt(len(est)))),
+                      "within_3_sigma": int(np.sum(np.abs(est - truth[k]) <= 3 * sig))}
     done["summary"] = summary
     path.write_text(json.dumps(done, indent=1, default=float))
     print(json.dumps(summary, indent=1))
 
 
 def main():
+    import logging
+
+    logging.basicConfig(format="%(asctime)s %(message)s", level=logging.WARNING)
+    logging.getLogger("identification.optimize").setLevel(logging.INFO)  # the corrected fit's trust-region steps
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("study")

@@ -1,7 +1,7 @@
 """Identification from large-motion recordings (issue 18): the reduced model linearized at rest is biased there,
-the "corrected" model (reduced + the nonlinear model's defect, rounds to a fixed point) is not; the direct
-nonlinear model's loss gradient against finite differences; the fixed-point acceleration and the sandwich
-covariance on their own. A soft hollow cube (297 DOFs) whose cavity is inflated well into its nonlinear range
+the "corrected" model (reduced + the nonlinear model's first-order defect, trust-region rounds) is not; the
+corrected surrogate agrees with the nonlinear model to second order about its correction point; the direct
+nonlinear model's loss gradient against finite differences. A soft hollow cube (297 DOFs) whose cavity is inflated well into its nonlinear range
 keeps these tests fast; the arm's study is scripts/large_motion_identification.py."""
 
 import numpy as np
@@ -9,11 +9,9 @@ import pytest
 
 import identification as idn
 import softjax as sj
-from identification.optimize import anderson_step
 from identification.problem import (
     ParameterSpace, Problem, Recording, Simulation, check_recordings, initial_registration,
 )
-from identification.uncertainty import covariance, sandwich_covariance
 
 from conftest import write_cube_robot
 
@@ -83,12 +81,12 @@ def test_corrected_fit_is_unbiased_on_large_motions(cube, large):
     for k, v in truth.items():
         assert abs(corrected.values[k] - v) <= 3 * corrected.std[k], (k, corrected.values[k], corrected.std[k])
     assert abs(corrected.values["young_modulus"] / truth["young_modulus"] - 1) < 0.02
-    # its standard errors are the sandwich of the reduced and nonlinear Jacobians; the nonlinear Fisher bound too
-    assert set(corrected.std_details) == {"std_fisher_nonlinear", "std_fisher_reduced"}
-    for k in truth:
-        assert corrected.std_details["std_fisher_nonlinear"][k] <= corrected.std[k] * (1 + 1e-6)
+    # the trust-region steps: every accepted one lowered the nonlinear loss; the reduced model's Fisher sigma too
+    losses = [r["nonlinear_loss_mm2"] for r in corrected.rounds if r["accepted"]]
+    assert all(b <= a for a, b in zip(losses, losses[1:]))
+    assert set(corrected.std_details) == {"std_fisher_reduced"}
     out = corrected.to_json()
-    assert out["simulator"] == "corrected" and "std_fisher_nonlinear" in out
+    assert out["simulator"] == "corrected" and "std_fisher_reduced" in out
 
 
 def test_nonlinear_model_loss_gradient_matches_finite_differences(cube):
@@ -119,40 +117,119 @@ def test_nonlinear_model_loss_gradient_matches_finite_differences(cube):
         assert g[i] == pytest.approx(fd, rel=2e-4, abs=1e-6 * abs(g).max()), (i, g[i], fd)
 
 
-def test_anderson_step_solves_a_slow_linear_fixed_point():
-    """x = G(x) = A x + b with a slow contraction (0.97) and a rotation: plain iteration needs ~500 steps for 1e-6,
-    the accelerated one dim + 2."""
-    rng = np.random.default_rng(1)
-    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
-    A = Q @ np.diag([0.97, -0.6, 0.3]) @ Q.T
-    b = rng.standard_normal(3) * 0.1
-    x_star = np.linalg.solve(np.eye(3) - A, b)
-    x, hist = np.zeros(3), []
-    for _ in range(5):
-        hist.append((x, A @ x + b))
-        x = anderson_step(hist, max_step=10.0)
-    assert np.abs(x - x_star).max() < 1e-8
-    y = np.zeros(3)
-    for _ in range(5):
-        y = A @ y + b
-    assert np.abs(y - x_star).max() > 1e-2
-    # a wild accelerated step falls back to the plain one
-    # (secant through f(0) = 1, f(1) = 0.9: the fixed point at 10, 8.1 from G(x_k) = 1.9)
-    assert np.array_equal(anderson_step([(np.zeros(3), np.ones(3)), (np.ones(3), np.full(3, 1.9))],
-                                        max_step=0.5), np.full(3, 1.9))
+
+def test_corrected_surrogate_is_first_order_in_the_parameters(cube):
+    """After :meth:`Simulation.correct_at` the surrogate equals the nonlinear model at the correction point and
+    differs from it by O(delta^2) at log p + delta (the defect alone, zeroth order: O(delta)), on a large
+    inflation of the cube."""
+    rec, log = idn.synthesize_recording(cube, _schedule(cube, 0.5, 1.8e3), 0.4, rate=RATE, dt=1e-3,
+                                        simulator="nonlinear", noise_mm=0.0)
+    p0 = {"alpha": 2.0, "beta": 0.001, "young_modulus": 1e4}
+    offs = [0.0]
+    recs = check_recordings(cube, [Recording(rec, log)], offs, 0.1)
+    sim = Simulation(cube, recs, offs, p0, simulator="corrected", dt=DT, integrator="trapezoidal", n_modes=8,
+                     max_offset=0.1, nonlinear_dt=DT / 4, fd_step=1e-3)
+    sim.correct_at(p0)
+    Y_sur, Yd_sur = sim.jitted(p0, sim.basis)[0]
+    Y_nl, Yd_nl = sim.nonlinear(p0)[0]
+    np.testing.assert_allclose(np.asarray(Y_sur), np.asarray(Y_nl), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(Yd_sur), np.asarray(Yd_nl), atol=1e-9)
+    zeroth = sim.basis._replace(defects=[(c, cd, 0 * D, 0 * Dd) for c, cd, D, Dd in sim.basis.defects])
+    motion = float(np.abs(np.asarray(Y_nl) - np.asarray(Y_nl)[0]).max())
+    direction = {"alpha": 1.0, "beta": -1.0, "young_modulus": 0.5}
+    err1, err0 = [], []
+    for delta in (0.1, 0.05):
+        ph = {k: v * float(np.exp(direction[k] * delta)) for k, v in p0.items()}
+        y_nl = np.asarray(sim.nonlinear(ph)[0][0])
+        err1.append(np.abs(np.asarray(sim.jitted(ph, sim.basis)[0][0]) - y_nl).max())
+        err0.append(np.abs(np.asarray(sim.jitted(ph, zeroth)[0][0]) - y_nl).max())
+    print(f"\nsurrogate error / motion ({motion * 1e3:.2f} mm) at delta 0.1, 0.05: first order "
+          f"{err1[0] / motion:.2e}, {err1[1] / motion:.2e}; defect only {err0[0] / motion:.2e}, {err0[1] / motion:.2e}")
+    assert err1[0] / err1[1] > 3.0  # second-order remainder (4 in the limit)
+    assert err0[0] / err0[1] < 2.5  # the zeroth-order correction leaves a first-order error
+    assert err1[1] < 0.2 * err0[1]
 
 
-def test_sandwich_covariance_reduces_to_fisher_and_matches_monte_carlo():
-    rng = np.random.default_rng(2)
-    J = rng.standard_normal((400, 3))
-    r = rng.standard_normal(400) * 0.1
-    np.testing.assert_allclose(sandwich_covariance(J, J, r), covariance(J, r), rtol=1e-12)
-    # estimator solving J_fit^T (y - J_mod theta) = 0, data y = J_mod theta_0 + noise: its spread is the sandwich
-    J_mod = J * np.array([0.4, 1.0, 1.5]) + 0.3 * rng.standard_normal((400, 3))
-    est = []
-    for k in range(400):
-        n = rng.standard_normal(400) * 0.1
-        est.append(np.linalg.solve(J.T @ J_mod, J.T @ n))
-    emp = np.cov(np.array(est).T)
-    pred = sandwich_covariance(J, J_mod, np.full(400, 0.1) * np.sqrt((400 - 3) / 400))
-    np.testing.assert_allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(pred)), rtol=0.12)
+class _TrustMock:
+    """One parameter E, phi = log E: the optimizer's round results and the losses scripted by the test."""
+
+    def __init__(self):
+        import types
+
+        from identification.problem import Corrected
+
+        self.fit = ("young_modulus",)
+        self.corrected = True
+        self.basis = Corrected(None, [], None, -np.inf * np.ones(1), np.inf * np.ones(1))
+        self.corrections, self.nl_loss, self.pred_loss = [], {}, None
+        self.space = types.SimpleNamespace(fit=["young_modulus"])
+        self.loss_of_jit = lambda Ys, th: self.pred_loss if Ys == "surrogate" else self.nl_loss[round(Ys[1], 9)]
+
+    # sim
+    def jitted(self, phys, basis):  # the surrogate is the nonlinear model at its correction point
+        exact = self.corrections and self.corrections[-1][0] == phys["young_modulus"]
+        return self.nonlinear(phys) if exact else "surrogate"
+
+    def nonlinear(self, phys):
+        return ("nonlinear", phys["young_modulus"])
+
+    def correct_at(self, phys, base=None, jacobian=True):
+        self.corrections.append((phys["young_modulus"], base is not None, jacobian))
+
+    # objective
+    @property
+    def problem(self):
+        return self
+
+    def inside_bounds(self, phi):
+        return phi
+
+    def to_theta(self, phi):
+        return phi
+
+    def parameters(self, phi):
+        return {"young_modulus": float(np.exp(phi[0]))}
+
+    def at_bounds(self, phi):
+        return []
+
+
+def test_trust_region_steps_accept_reject_and_converge():
+    """The corrected fit's round logic: the first correction point at the start, a rejected step (radius cut, back to the point),
+    an accepted step that reached the box as predicted (radius doubled, correction rebuilt with its slope), and
+    convergence on an accepted step below round_rtol."""
+    from identification.optimize import OptimizerRun, Stopping, _end_of_corrected_round, start_trust_region
+
+    m = _TrustMock()
+    stop = Stopping(max_iter=100, gtol=1e-6, ftol=1e-7, max_rounds=10, round_rtol=1e-4, trust_radius=0.5)
+    run = OptimizerRun(np.array([0.0]), None)
+    m.pred_loss, m.nl_loss[1.0] = 5.0, 4.0
+    start_trust_region(run, m, m, stop)  # the first correction point: the start, E = 1
+    assert m.corrections == [(1.0, False, True)] and run.trust["radius"] == 0.5 and run.trust["loss"] == 4.0
+    np.testing.assert_allclose([m.basis.lo[0], m.basis.hi[0]], [-0.5, 0.5])
+    # a step to log E = 0.5 predicted 2.0, the nonlinear loss rose: rejected
+    run.theta, m.pred_loss = np.array([0.5]), 2.0
+    m.nl_loss[round(float(np.exp(0.5)), 9)] = 6.0
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert run.trust["radius"] == pytest.approx(0.125) and run.theta[0] == 0.0 and len(m.corrections) == 1
+    assert not run.rounds[-1]["accepted"]
+    np.testing.assert_allclose([m.basis.lo[0], m.basis.hi[0]], [-0.125, 0.125])
+    # a step to the box edge, decrease as predicted: accepted, radius doubled, correction rebuilt there
+    run.theta, m.pred_loss = np.array([0.125]), 3.0
+    m.nl_loss[round(float(np.exp(0.125)), 9)] = 3.05
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert run.trust["radius"] == pytest.approx(0.25) and run.rounds[-1]["accepted"]
+    assert m.corrections[-1] == (pytest.approx(np.exp(0.125)), True, True)
+    np.testing.assert_allclose([m.basis.lo[0], m.basis.hi[0]], [0.125 - 0.25, 0.125 + 0.25])
+    # the next optimum moves by 5e-5 relative with a decrease: converged, defect refreshed without new slopes
+    run.theta = np.array([0.125 + 5e-5])
+    m.pred_loss = 3.0
+    m.nl_loss[round(float(np.exp(0.125 + 5e-5)), 9)] = 3.04
+    assert _end_of_corrected_round(run, m, m, stop, True)
+    assert run.converged and m.corrections[-1][1:] == (True, False)
+    # a step below round_rtol rejected by the loss's round-off: converged at the correction point itself
+    anchor = float(run.theta[0])
+    run.theta = np.array([anchor + 1e-6])
+    m.nl_loss[round(float(np.exp(anchor + 1e-6)), 9)] = run.trust["loss"] + 1e-12
+    assert _end_of_corrected_round(run, m, m, stop, True)
+    assert run.converged and float(run.theta[0]) == anchor and not run.rounds[-1]["accepted"]

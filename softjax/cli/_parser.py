@@ -182,15 +182,15 @@ def _add_identification_commands(sub) -> None:
     s.add_argument("--dt", type=float, default=0.01, help="simulation step of the fit, s")
     s.add_argument("--model", default="reduced", choices=["reduced", "corrected", "linear", "nonlinear"],
                    help="reduced: linearized model on lowest modes + static shapes, exact discretization (default; "
-                        "small motions); corrected: reduced + the full-order nonlinear model's defect, re-simulated "
-                        "each round (large motions, unbiased); linear: full-order linearized model; nonlinear: "
+                        "small motions); corrected: reduced + the full-order nonlinear model's first-order defect, "
+                        "re-simulated at each trust-region step (large motions: the nonlinear model's estimate); linear: full-order linearized model; nonlinear: "
                         "full-order eq. 1 differentiated directly (small/moderate motions)")
     s.add_argument("--n-modes", type=int, default=16,
                    help="modes in the reduced basis (with --model reduced|corrected)")
     s.add_argument("--nonlinear-dt", type=float, default=None,
                    help="step of the nonlinear simulations of --model corrected, s (default dt / 4)")
     s.add_argument("--max-rounds", type=int, default=None,
-                   help="basis (and correction) rounds at most (default 4; 12 with --model corrected)")
+                   help="basis (and correction) rounds at most (default 4; 15 trust-region steps with --model corrected)")
     s.add_argument("--frame", default="auto", choices=["auto", "fit", "fixed"],
                    help="mocap frame: auto/fit = closed-form rigid transform per recording; fixed = identity")
     s.add_argument("--time-offset", default="auto", help="'auto' or seconds (pressure clock - marker clock)")
