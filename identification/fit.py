@@ -187,7 +187,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     (full-order linearized model, ``integrator`` with step ``dt``), "nonlinear" (full-order eq. 1, differentiated
     through its modified-Newton steps: small and moderate motions) or "corrected" (large motions: the reduced
     model plus the first-order defect of the full-order nonlinear model at a correction point, simulated on the
-    host at ``nonlinear_dt``, default dt / 4; trust-region rounds until an accepted step moves the parameters by
+    host at ``nonlinear_dt``, default dt / 4; trust-region rounds until a proposed step moves the parameters by
     less than ``round_rtol``: the nonlinear model's own least-squares estimate and Fisher covariance; see
     :class:`~identification.problem.Simulation` and :mod:`identification.optimize`).
     ``max_rounds`` / ``round_rtol`` default to 4 / 1e-3, for "corrected" to 15 / 1e-4.

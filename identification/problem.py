@@ -295,8 +295,14 @@ class Simulation:
 
     def nonlinear(self, phys: dict) -> list:
         """"corrected": per recording (nonlinear markers, their rates) on the step grid, as :meth:`__call__`
-        returns them."""
-        return [(jnp.asarray(Y), jnp.asarray(Yd)) for Y, Yd in self.nonlinear_markers(phys)]
+        returns them. The last 8 results are kept (the E presearch's best simulation is the start's correction)."""
+        key = tuple(float(phys[k]) for k in PARAMETERS)
+        cache = self.__dict__.setdefault("_nonlinear_cache", {})
+        if key not in cache:
+            if len(cache) >= 8:
+                cache.pop(next(iter(cache)))
+            cache[key] = [(jnp.asarray(Y), jnp.asarray(Yd)) for Y, Yd in self.nonlinear_markers(phys)]
+        return cache[key]
 
 
 def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_offset: float, frame: str):
