@@ -171,7 +171,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                    optimizer: str = "lbfgs", max_iter: int = 60, learning_rate: float = 0.05, gtol: float = 1e-6,
                    ftol: float = 1e-7, bounds: dict | None = None, checkpoint=None, progress: bool = True,
                    compute_std: bool = True, n_modes: int = 16, max_rounds: int | None = None,
-                   round_rtol: float | None = None, nonlinear_dt: float | None = None) -> FitResult:
+                   round_rtol: float | None = None, nonlinear_dt: float | None = None,
+                   surrogate: str = "auto") -> FitResult:
     """Fit ``fit`` (subset of alpha, beta, young_modulus) to ``recordings`` (list of :class:`Recording`).
 
     ``initial``: starting values (default: the robot's). ``frame``: "auto" or "fit" (the closed-form optimal rigid
@@ -189,7 +190,9 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     model plus the first-order defect of the full-order nonlinear model at a correction point, simulated on the
     host at ``nonlinear_dt``, default dt / 4; trust-region rounds until a proposed step moves the parameters by
     less than ``round_rtol``: the nonlinear model's own least-squares estimate and Fisher covariance; see
-    :class:`~identification.problem.Simulation` and :mod:`identification.optimize`).
+    :class:`~identification.problem.Simulation` and :mod:`identification.optimize`). Its derivatives are the
+    nonlinear simulator's sensitivities; ``surrogate`` "auto" (the reduced model's curvature while a round cuts the
+    nonlinear loss by more than 20 %, then the nonlinear model's Gauss-Newton model), "reduced" or "linear".
     ``max_rounds`` / ``round_rtol`` default to 4 / 1e-3, for "corrected" to 15 / 1e-4.
     """
     t_start = time.perf_counter()
@@ -212,7 +215,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     max_rounds = (15 if corrected else 4) if max_rounds is None else max_rounds
     round_rtol = (1e-4 if corrected else 1e-3) if round_rtol is None else round_rtol
     sim = Simulation(model, recs, offs, p0, simulator=simulator, dt=dt, integrator=integrator, n_modes=n_modes,
-                     max_offset=max_offset, nonlinear_dt=nonlinear_dt, fit=fit)
+                     max_offset=max_offset, nonlinear_dt=nonlinear_dt, fit=fit, surrogate=surrogate)
     lap("setup (reduced basis)" if sim.reduced else "setup")
 
     # ---- starting values: E from a coarse grid (when fitted), then frame and offset per recording

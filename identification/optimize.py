@@ -167,7 +167,9 @@ class Descent:
 class Stopping:
     """When the optimizer stops: ``max_iter`` iterations in all; a round ends when the gradient's max norm is
     <= ``gtol`` (1 + loss) or the relative loss change stays below ``ftol`` twice; at most ``max_rounds`` rounds,
-    done when the parameters moved by less than ``round_rtol`` over one ("corrected": over an accepted step)."""
+    done when the parameters moved by less than ``round_rtol`` over one ("corrected": over an accepted step, or
+    an accepted step whose predicted chi^2 decrease is <= ``chi2_tol``, i.e. a step of < sqrt(chi2_tol) standard
+    deviations in the Mahalanobis norm of the Fisher covariance)."""
 
     max_iter: int
     gtol: float
@@ -175,6 +177,7 @@ class Stopping:
     max_rounds: int
     round_rtol: float
     trust_radius: float = 1.0  # "corrected": the first trust region, +- in log p
+    chi2_tol: float = 0.01  # "corrected": a step worth < 0.1 sigma ends the fit
 
 
 def _resume(run: OptimizerRun, saved: dict, sim) -> None:
@@ -294,22 +297,31 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
     entry = {"round": run.round, "iterations": run.it, **{k: cur[k] for k in fit}}
     tr = run.trust
     ref = run.basis_at
-    base = sim.nonlinear(cur)
+    base = sim.nonlinear(cur, jacobian=getattr(sim, "derivatives", "") == "sensitivities")  # for the next correction
     actual = float(loss(base, th))
     step = max(abs(np.log(cur[k] / ref[k])) for k in fit)
     moved = max(abs(cur[k] / ref[k] - 1) for k in fit)
     pred_dec, act_dec = tr["loss"] - predicted, tr["loss"] - actual
     rho = act_dec / pred_dec if pred_dec > 0 else (1.0 if act_dec >= 0 else -np.inf)
     accepted = actual <= tr["loss"]
+    # the predicted decrease in chi^2 units (sum r^2 / s^2 with the noise variance s^2 ~ the loss per sample): for
+    # a Gauss-Newton step, the squared Mahalanobis length of the step in the Fisher covariance
+    n_total = getattr(problem, "n_total", None)
+    chi2 = float(pred_dec * n_total / tr["loss"]) if (n_total and tr["loss"] > 0) else float("inf")
     tr["steps"].append({"round": run.round, **{k: cur[k] for k in fit}, "nonlinear_loss_mm2": actual,
-                        "predicted_loss_mm2": predicted, "rho": float(rho), "accepted": bool(accepted)})
+                        "predicted_loss_mm2": predicted, "rho": float(rho), "accepted": bool(accepted),
+                        "predicted_chi2_decrease": chi2})
     run.rounds.append(dict(entry, nonlinear_loss_mm2=actual, accepted=bool(accepted)))
-    log.info("round %d: %s, nonlinear loss %.6g mm^2 (predicted %.6g, at the point %.6g), rho %.3g, %s; "
-             "radius %.3g", run.round, ", ".join(f"{k} {cur[k]:.6g}" for k in fit), actual, predicted, tr["loss"],
-             rho, "accepted" if accepted else "rejected", tr["radius"])
-    if moved <= stop.round_rtol:  # the surrogate's optimum is at the correction point: converged
-        if accepted:
-            sim.correct_at(cur, base, jacobian=False)  # the reported model: the nonlinear one at the estimate
+    log.info("round %d: %s, nonlinear loss %.6g mm^2 (predicted %.6g, at the point %.6g; chi^2 decrease %.3g), "
+             "rho %.3g, %s; radius %.3g", run.round, ", ".join(f"{k} {cur[k]:.6g}" for k in fit), actual, predicted,
+             tr["loss"], chi2, rho, "accepted" if accepted else "rejected", tr["radius"])
+    if moved <= stop.round_rtol or (accepted and chi2 <= stop.chi2_tol):  # converged
+        if accepted:  # the reported model: the nonlinear one at the estimate, in the reduced form (std_details)
+            if getattr(sim, "surrogate", "reduced") == "linear":
+                sim.surrogate = "reduced"
+                sim.correct_at(cur, base)  # the sensitivities of ``base`` are kept: no simulation
+            else:
+                sim.correct_at(cur, base, jacobian=False)
             run.basis_at = cur
             tr.update(loss=actual, phi=np.asarray(run.theta))
         else:  # a step below the tolerance rejected by the loss's round-off: the estimate is the point itself
@@ -318,6 +330,13 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
         run.converged = round_done and not run.at_bounds
         return True
     if accepted:
+        if (getattr(sim, "surrogate_policy", "reduced") == "auto" and sim.surrogate == "reduced"
+                and act_dec < 0.2 * tr["loss"]):
+            # the end game: the nonlinear model's own Gauss-Newton model from here on (the reduced model's
+            # curvature undershot alpha's steps on the arm by ~20 % a round, measured)
+            sim.surrogate = "linear"
+            log.info("round %d: the loss fell by %.3g %%: the linear (Gauss-Newton) surrogate from here on",
+                     run.round, 100 * act_dec / tr["loss"])
         sim.correct_at(cur, base)
         if rho > 0.75 and step > 0.9 * tr["radius"]:
             tr["radius"] *= 2.0

@@ -151,8 +151,11 @@ class Simulation:
 
     "corrected" (large motions): y(theta) = y_red(theta) + c + D (log p - log p_k), with the defect c = y_nl(theta_k)
     - y_red(theta_k) of the full-order nonlinear model (:class:`softjax.NonlinearSimulator`, step ``nonlinear_dt``)
-    at the correction point theta_k and D its forward-difference derivative in log p of the fitted parameters
-    ``fit`` (one more nonlinear simulation each): the surrogate equals the nonlinear model in value and first
+    at the correction point theta_k and D its derivative in log p of the fitted parameters ``fit``: ``derivatives``
+    "sensitivities" (default: the nonlinear simulator's tangent-linear model, 1.3-3.7 simulations' time more on
+    the arm, errors 1e-4 to 1.5e-3 of the columns, minus the reduced model's central differences) or
+    "forward-differences" (step ``fd_step``, one more nonlinear simulation each; truncation errors 0.2-1 %): the
+    surrogate equals the nonlinear model in value and first
     derivatives at theta_k (first-order model management), so a fit whose rounds (a trust region, see
     :mod:`identification.optimize`) settle at theta* minimises the nonlinear model's own least squares, J_nl^T r =
     0, and its Gauss-Newton covariance is the nonlinear model's Fisher matrix. The basis then is a
@@ -160,7 +163,7 @@ class Simulation:
 
     def __init__(self, model, recs, offsets, p0: dict, *, simulator: str, dt: float, integrator: str,
                  n_modes: int, max_offset: float, nonlinear_dt: float | None = None, fit=PARAMETERS,
-                 fd_step: float = 3e-3):
+                 fd_step: float = 3e-3, derivatives: str = "sensitivities", surrogate: str = "auto"):
         if simulator not in SIMULATORS:
             raise SoftjaxError(f"unknown simulator {simulator!r} ({', '.join(SIMULATORS)})")
         self.model = model
@@ -170,6 +173,13 @@ class Simulation:
         self.integrator = integrator
         self.fit = tuple(fit)
         self.fd_step = float(fd_step)
+        if derivatives not in ("sensitivities", "forward-differences"):
+            raise SoftjaxError(f"unknown derivatives {derivatives!r} (sensitivities, forward-differences)")
+        self.derivatives = derivatives
+        if surrogate not in ("auto", "reduced", "linear"):
+            raise SoftjaxError(f"unknown surrogate {surrogate!r} (auto, reduced, linear)")
+        self.surrogate_policy = surrogate
+        self.surrogate = "linear" if surrogate == "linear" else "reduced"  # the current correction's form
         self.corrected = simulator == "corrected"
         self.reduced = simulator in ("reduced", "corrected")
         self.logs = [r.pressures for r in recs]
@@ -221,6 +231,9 @@ class Simulation:
             dx = jnp.log(jnp.stack([jnp.asarray(phys[k], jnp.float64) for k in self.fit])) - V.anchor
             out = []
             for (Z, _), (c, cd, D, Dd) in zip(self.inputs, V.defects):
+                if V.V is None:  # the "linear" surrogate: y_nl(theta_k) + J_nl (log p - log p_k)
+                    out.append((c + D @ dx, cd + Dd @ dx))
+                    continue
                 Y, Yd = self.rollout(p, Z, rates=True, basis=V.V)
                 out.append((Y + c + D @ dx, Yd + cd + Dd @ dx))
             return out
@@ -248,61 +261,102 @@ class Simulation:
             self.basis = self.basis_at(phys)
 
     def correct_at(self, phys: dict, base: list | None = None, *, jacobian: bool = True) -> None:
-        """"corrected": the basis and the nonlinear correction at ``phys``: the defect from the nonlinear
-        simulation ``base`` (:meth:`nonlinear` at ``phys``; simulated when None) and, with ``jacobian``, its
-        derivative by forward differences (step ``fd_step`` in log p, one nonlinear simulation per fitted
-        parameter); without, the previous derivative is kept. The trust region is kept."""
+        """"corrected": the basis and the nonlinear correction at ``phys`` in the form :attr:`surrogate`: the
+        nonlinear simulation ``base`` (:meth:`nonlinear` at ``phys``; simulated when None) and, with ``jacobian``,
+        its derivative J_nl in log p (``derivatives``: the nonlinear sensitivities, or forward differences, step
+        ``fd_step``); without, the previous derivative is kept (the form unchanged). "reduced": y_red(theta) + c +
+        (J_nl - J_red) (log p - log p_k) (J_red by central differences of the reduced model, or forward with the
+        nonlinear ones); "linear": y_nl(theta_k) + J_nl (log p - log p_k) (Gauss-Newton, no reduced model). The
+        trust region is kept."""
         phys = {k: float(v) for k, v in phys.items()}
-        V = self.basis_at(phys).V
-        red = self._reduced_jit(phys, V)
-        base = self.nonlinear(phys) if base is None else base
-        if jacobian:
+        linear = self.surrogate == "linear"
+        if not jacobian and (self.basis.V is None) != linear:
+            raise SoftjaxError("correct_at(jacobian=False) keeps the derivative: the surrogate's form cannot change")
+        V = None if linear else self.basis_at(phys).V
+        sens = jacobian and self.derivatives == "sensitivities"
+        base = self.nonlinear(phys, jacobian=sens) if base is None else base
+        red = None if linear else self._reduced_jit(phys, V)
+        if sens:
+            J = self.nonlinear_jacobian(phys)
+            if not linear:
+                h = 1e-3  # the reduced model is smooth (no iterations): central differences, error ~h^2 / 6
+                cols = []
+                for k in self.fit:
+                    up = self._reduced_jit(dict(phys, **{k: phys[k] * float(np.exp(h))}), V)
+                    dn = self._reduced_jit(dict(phys, **{k: phys[k] * float(np.exp(-h))}), V)
+                    cols.append([((a[0] - b[0]) / (2 * h), (a[1] - b[1]) / (2 * h)) for a, b in zip(up, dn)])
+                J = [(jY - jnp.stack([c[i][0] for c in cols], -1), jYd - jnp.stack([c[i][1] for c in cols], -1))
+                     for i, (jY, jYd) in enumerate(J)]
+        elif jacobian:
             h = self.fd_step
             cols = []
             for k in self.fit:
                 ph = dict(phys, **{k: phys[k] * float(np.exp(h))})
-                cols.append((self.nonlinear(ph), self._reduced_jit(ph, V)))
-            D = [(jnp.stack([((nl[i][0] - base[i][0]) - (rd[i][0] - red[i][0])) / h for nl, rd in cols], -1),
-                  jnp.stack([((nl[i][1] - base[i][1]) - (rd[i][1] - red[i][1])) / h for nl, rd in cols], -1))
+                nl = self.nonlinear(ph)
+                rd = None if linear else self._reduced_jit(ph, V)
+                cols.append([(((nl[i][0] - base[i][0]) - (0 if linear else rd[i][0] - red[i][0])) / h,
+                              ((nl[i][1] - base[i][1]) - (0 if linear else rd[i][1] - red[i][1])) / h)
+                             for i in range(len(self.inputs))])
+            J = [(jnp.stack([c[i][0] for c in cols], -1), jnp.stack([c[i][1] for c in cols], -1))
                  for i in range(len(self.inputs))]
         else:
-            D = [(d[2], d[3]) for d in self.basis.defects]
-        defects = [(Yn - Yr, Ydn - Ydr, Dy, Dyd)
-                   for (Yn, Ydn), (Yr, Ydr), (Dy, Dyd) in zip(base, red, D)]
+            J = [(d[2], d[3]) for d in self.basis.defects]
+        if linear:
+            defects = [(Yn, Ydn, Dy, Dyd) for (Yn, Ydn), (Dy, Dyd) in zip(base, J)]
+        else:
+            defects = [(Yn - Yr, Ydn - Ydr, Dy, Dyd) for (Yn, Ydn), (Yr, Ydr), (Dy, Dyd) in zip(base, red, J)]
         anchor = jnp.log(jnp.asarray([phys[k] for k in self.fit], jnp.float64))
         self.basis = Corrected(V, defects, anchor, self.basis.lo, self.basis.hi)
 
-    def nonlinear_markers(self, phys: dict) -> list:
+    def nonlinear_markers(self, phys: dict, sensitivities: bool = False, *,
+                          step: float | None = None) -> tuple[list, list | None]:
         """Per recording the full-order nonlinear (markers, marker rates), each (T+1, k, 3), on the step grid (host
         :class:`softjax.NonlinearSimulator` at ``nonlinear_dt``, from the static equilibrium under the log's
-        pressures at t = 0; the rates by central differences on the simulator's finer steps)."""
+        pressures at t = 0; the rates by central differences on the simulator's finer steps); with
+        ``sensitivities`` also their derivatives in log p of ``fit`` (T+1, k, 3, P) (else None). ``step``: the
+        simulator's step instead of ``nonlinear_dt`` (a multiple of it dividing dt; the E presearch's coarse runs)."""
         import softjax as sj  # the host simulator (not part of the traced model)
 
         t0 = time.perf_counter()
         r = self.robot
         mat = sj.Material(float(phys["young_modulus"]), r.poisson_ratio, r.density)
-        nl = sj.NonlinearSimulator(self.model, self.nonlinear_dt, self.integrator, material=mat,
+        h = self.nonlinear_dt if step is None else float(step)
+        nl = sj.NonlinearSimulator(self.model, h, self.integrator, material=mat,
                                    alpha=float(phys["alpha"]), beta=float(phys["beta"]))
-        stride = int(round(self.dt / self.nonlinear_dt))
-        out = []
+        stride = int(round(self.dt / h))
+        out, jac = [], ([] if sensitivities else None)
         for log, (_, T) in zip(self.logs, self.inputs):
-            tr = nl.run(log, T * self.dt, initial="equilibrium")
-            rate = np.gradient(tr.markers, self.nonlinear_dt, axis=0)
+            tr = nl.run(log, T * self.dt, initial="equilibrium", sensitivities=self.fit if sensitivities else None)
+            rate = np.gradient(tr.markers, h, axis=0)
             out.append((tr.markers[::stride][:T + 1], rate[::stride][:T + 1]))
+            if sensitivities:
+                dY = tr.marker_sensitivities
+                jac.append((dY[::stride][:T + 1], np.gradient(dY, h, axis=0)[::stride][:T + 1]))
         self.nonlinear_seconds += time.perf_counter() - t0
         self.nonlinear_runs += 1
-        return out
+        return out, jac
 
-    def nonlinear(self, phys: dict) -> list:
-        """"corrected": per recording (nonlinear markers, their rates) on the step grid, as :meth:`__call__`
-        returns them. The last 8 results are kept (the E presearch's best simulation is the start's correction)."""
+    def _cached(self, phys: dict, jacobian: bool):
         key = tuple(float(phys[k]) for k in PARAMETERS)
         cache = self.__dict__.setdefault("_nonlinear_cache", {})
-        if key not in cache:
+        if key not in cache or (jacobian and cache[key][1] is None):
+            cache.pop(key, None)
             if len(cache) >= 8:
                 cache.pop(next(iter(cache)))
-            cache[key] = [(jnp.asarray(Y), jnp.asarray(Yd)) for Y, Yd in self.nonlinear_markers(phys)]
+            out, jac = self.nonlinear_markers(phys, sensitivities=jacobian)
+            cache[key] = ([(jnp.asarray(Y), jnp.asarray(Yd)) for Y, Yd in out],
+                          None if jac is None else [(jnp.asarray(a), jnp.asarray(b)) for a, b in jac])
         return cache[key]
+
+    def nonlinear(self, phys: dict, jacobian: bool = False) -> list:
+        """"corrected": per recording (nonlinear markers, their rates) on the step grid, as :meth:`__call__`
+        returns them; with ``jacobian`` their sensitivities are computed along (:meth:`nonlinear_jacobian`). The
+        last 8 results are kept."""
+        return self._cached(phys, jacobian)[0]
+
+    def nonlinear_jacobian(self, phys: dict) -> list:
+        """Per recording d (markers, rates) / d log p of ``fit``, each (T+1, k, 3, P), of the nonlinear model."""
+        return self._cached(phys, True)[1]
 
 
 def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_offset: float, frame: str):
@@ -312,8 +366,9 @@ def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_off
     stiffness. So E is grid-searched over x/÷ 3 of ``p0`` (with the offset/frame estimate at each value).
 
     "corrected": the grid is simulated by the nonlinear model (the reduced model's choice is biased on large
-    motions: measured on the arm, x1.43 of the truth where the grid held the truth); a grid value whose nonlinear
-    simulation fails is skipped.
+    motions: measured on the arm, x1.43 of the truth where the grid held the truth) at the fit's step dt (4x fewer
+    steps than the correction's: the trapezoidal rule's frequency error (w dt)^2 / 12, 0.13 % at the arm's 2.4 Hz
+    at 120 Hz, is far below the grid's x1.4 spacing); a grid value whose nonlinear simulation fails is skipped.
 
     Returns (best E, its simulation, the grid as [(E, rms of the frame/offset fit)])."""
     best = None
@@ -322,7 +377,7 @@ def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_off
         trial = dict(p0, young_modulus=p0["young_modulus"] * fac)
         if sim.corrected:
             try:
-                out = sim.nonlinear(trial)
+                out = [(jnp.asarray(Y), jnp.asarray(Yd)) for Y, Yd in sim.nonlinear_markers(trial, step=sim.dt)[0]]
             except SoftjaxError:
                 grid.append((trial["young_modulus"], float("inf")))
                 continue

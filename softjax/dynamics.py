@@ -17,6 +17,15 @@ residual is evaluated). Measured (arm_paper, 1 s after a 40 + 30 kPa step, trape
 iterations per step, markers within 1.8e-6 m of a run with rtol = 1e-9 and no utol test (6.7 iterations per step)
 for a tip excursion of ~8e-3 m; arm_coarse 0.3e-6 m. Pass ``utol=0`` for the residual test alone.
 
+Sensitivities (``NonlinearSimulator.run(..., sensitivities=("alpha", "beta", "young_modulus"))``): d markers / d log p
+by the tangent-linear model of the discrete steps, (M + c_d D + c_k K(u1)) s_a1 = -(D s_vs + dD/dp v1 + K(u1) s_us +
+dr/dp), solved per step by conjugate gradients preconditioned with the step's iteration matrix (K(u1) s by a batched
+JAX Hessian-vector product, never assembled). Exact derivative of the converged discrete solution (tested against
+central differences of runs converged to rtol 1e-10: 2e-6 relative on the cube with the solves converged).
+Measured on arm_coarse (bench/bench_sensitivities.py, dt = 2.08 ms): 3.4 CG iterations per step at the default
+``sensitivity_rtol`` 1e-4, the run 2.3-4.7x as long as without (three forward differences: 3x, with 7-70x larger
+errors, 0.2-1 % of the columns).
+
 The linear simulator with Rayleigh D carries the products M v, K v, K d, M a, K a along the steps (M a from
 S a = rhs), so a step is one SpMV and one solve (resynchronised by explicit products every 64 steps).
 """
@@ -60,6 +69,11 @@ class Trajectory:
     refactorizations: int = 0
     seconds: float = 0.0
     substep_retries: int = 0  # nonlinear steps that needed the backward-Euler substeps
+    # d markers / d log p (T, k, 3, P) for the parameters ``sensitivity_names`` (NonlinearSimulator.run's
+    # ``sensitivities``): the tangent-linear model of the discrete equations, exact at their converged solution
+    marker_sensitivities: np.ndarray | None = None
+    sensitivity_names: tuple = ()
+    sensitivity_iterations: np.ndarray | None = None  # per step, the sensitivity solve's iterations
 
     @property
     def tip(self) -> np.ndarray:
@@ -217,6 +231,25 @@ class LinearSimulator:
         )
 
 
+def _sensitivity_functions(model: FEModel):
+    """Jitted, once per model: the static force's directional derivatives in (u, E), columns of K(u) Su + dr/dE dE,
+    and the markers' in u (the sensitivities' products)."""
+    fns = model.__dict__.get("_sensitivity_fns")
+    if fns is None:
+        import jax
+
+        def force_jvp(u, mat, z, g, Su, dE):
+            f = lambda uu, EE: model.residual(uu, mat._replace(young_modulus=EE), z, g)  # noqa: E731
+            return jax.vmap(lambda s, d: jax.jvp(f, (u, mat.young_modulus), (s, d))[1], in_axes=(1, 0),
+                            out_axes=1)(Su, dE)
+
+        def marker_jvp(u, Su):
+            return jax.vmap(lambda s: jax.jvp(model.marker_positions, (u,), (s,))[1], in_axes=1, out_axes=-1)(Su)
+
+        fns = model.__dict__["_sensitivity_fns"] = (jax.jit(force_jvp), jax.jit(marker_jvp))
+    return fns
+
+
 class NonlinearSimulator:
     """Nonlinear full-order dynamics M a + D v + grad Pi(u; z(t), g) = 0 (eq. 1) with Rayleigh D = aM + bK0."""
 
@@ -240,8 +273,10 @@ class NonlinearSimulator:
             pts = np.asarray(model.mesh.points)
             utol = 1e-6 * float(np.linalg.norm(pts.max(0) - pts.min(0)))
         self.rtol, self.utol, self.max_iter = rtol, float(utol), max_iter
+        self.sensitivity_rtol = self.SENSITIVITY_RTOL
         self._solver = as_solver(solver)
         zr = np.zeros(model.m) if reference_z is None else np.asarray(reference_z, dtype=np.float64)
+        reference_u_given = reference_u is not None
         if reference_u is None:
             reference_u = solve_equilibrium(model, material, zr, np.asarray(self.g)).u
         self.reference_u = np.asarray(reference_u)
@@ -256,6 +291,8 @@ class NonlinearSimulator:
         self._refac_iters, self._refac_gap = 6, 5  # refresh S after a step needing >= 6 its, at most every 5 steps
         self._fg = -np.asarray(model.gravity_force(material, self.g))
         self.f_scale = float(np.linalg.norm(self._fg)) or 1.0
+        self._own_reference, self._zr = reference_u_given is False, zr
+        self._Ss = self.S  # the sensitivities' iteration matrix (the primal's, or a fresher one of their own)
 
     def static_residual(self, u, z):
         return np.asarray(self.model.residual(jnp.asarray(u), self.material, jnp.asarray(z), self.g))
@@ -274,7 +311,7 @@ class NonlinearSimulator:
     def _refactor(self, u, z):
         K = self.model.pattern.symmetric_csc(self.model.tangent_values(jnp.asarray(u), self.material, jnp.asarray(z)))
         S = self._Mg.tocsc() + self._c_k * K
-        self.S = self._solver.factorize(S)
+        self.S = self._Ss = self._solver.factorize(S)
 
     def _matrices(self, h, scheme, K):
         """(Mg, S) for step size h and the integrator ``scheme``: Mg = M + g1 h D, S = Mg + b1 h^2 K."""
@@ -346,6 +383,7 @@ class NonlinearSimulator:
         hs = h / n_sub
         its, refacs = 0, 0
         be = integrators.integrator("backward-euler")
+        self._substeps = []  # (scheme, h, (Mg, S), (u1, v1)) of each substep, for the sensitivities
         for _ in range(n_sub):
             K = self.model.pattern.symmetric_csc(self.model.tangent_values(jnp.asarray(u), self.material,
                                                                            jnp.asarray(z1)))
@@ -356,13 +394,105 @@ class NonlinearSimulator:
             its += it
             if not ok:
                 return False, its, refacs, (u, v, a), cause + f" (in {n_sub} substeps)"
+            self._substeps.append((be, hs, mats, (u, v)))
         return True, its, refacs, (u, v, a), ""
 
+    # ---------------------------------------------------------------- sensitivities (tangent-linear model)
+    SENSITIVITY_PARAMETERS = ("alpha", "beta", "young_modulus")
+    # relative residual of each step's sensitivity solve (arm_coarse: 1e-4 gives 3.6 CG iterations per step and
+    # 2e-4 relative error of the columns, 1e-6 5.1 iterations; forward differences of step 3e-3 err by 0.2-1 %)
+    SENSITIVITY_RTOL = 1e-4
+
+    def _sensitivity_setup(self, names):
+        """Jitted products and the damping derivatives for d/d log p, p in ``names``."""
+        import jax
+
+        names = tuple(names)
+        bad = [k for k in names if k not in self.SENSITIVITY_PARAMETERS]
+        if bad or len(set(names)) != len(names):
+            raise SoftjaxError(f"sensitivities {names!r}: each one of {', '.join(self.SENSITIVITY_PARAMETERS)}, once")
+        model, mat, g = self.model, self.material, self.g
+        E = jnp.asarray(float(mat.young_modulus), jnp.float64)
+        fns = _sensitivity_functions(model)
+        mat_j = Material(E, jnp.asarray(float(mat.poisson_ratio)), jnp.asarray(float(mat.density)))
+        self._force_jvp = lambda u, z, Su, dE: fns[0](u, mat_j, z, g, Su, dE)  # noqa: E731
+        self._marker_jvp = fns[1]
+        self._dE = jnp.asarray([float(E) if k == "young_modulus" else 0.0 for k in names])
+        dD = []  # d D / d log p as sparse matrices
+        for k in names:
+            if k == "alpha":
+                dD.append(self.alpha * self.M)
+            elif k == "beta":
+                dD.append(self.beta * self.K0)
+            else:  # D = beta K0(E), K0 = K(u_ref(E); E): d/dlogE = beta (dK/dlogE + dK/du du_ref/dlogE)
+                ur, zr = jnp.asarray(self.reference_u), jnp.asarray(self._zr)
+                du = np.zeros(model.n)
+                if self._own_reference:  # u_ref is this simulator's gravity equilibrium: it moves with E
+                    fE = np.asarray(self._force_jvp(ur, zr, jnp.zeros((model.n, 1)), E[None]))[:, 0]
+                    du = -self._solver.factorize(self.K0.tocsc()).solve(fE)
+                tv = lambda uu, EE: model.tangent_values(uu, mat_j._replace(young_modulus=EE), zr)  # noqa: E731
+                dv = jax.jvp(tv, (ur, E), (jnp.asarray(du), E))[1]
+                dD.append(self.beta * model.pattern.matrix(dv))
+        self._dD = [m.tocsr() for m in dD]
+        return names
+
+    def _sensitivity_step(self, sens, scheme, h, Mg, S, u1, v1, z1, *, own=True):
+        """Propagate (Su, Sv, Sa) (n, P) through one step: M sa1 + D sv1 + dD v1 + K(u1) su1 + dr/dp = 0 with
+        (su1, sv1) = scheme.correct(h, scheme.predict(h, su, sv, sa), sa1), i.e. (Mg + ck K(u1)) sa1 = b, solved by
+        conjugate gradients preconditioned with S (the step's iteration matrix; a fresh one at u1 when they
+        converge slowly), one column per parameter. Returns (sens, iterations)."""
+        Su, Sv, Sa = sens
+        Sus, Svs = scheme.predict(h, Su, Sv, Sa)
+        ck = scheme.iteration_weights(h)[1]
+        u1j, z1j = jnp.asarray(u1), jnp.asarray(z1)
+        zero_E = jnp.zeros_like(self._dE)
+        const = self.D @ Svs + np.stack([m @ v1 for m in self._dD], 1)
+        # start: sa1 = -(b0/b1) sa (the primal's first guess); one product gives the start's residual
+        x = -(self.scheme.b0 / self.scheme.b1) * Sa if scheme is self.scheme else np.zeros_like(Sa)
+        F = np.asarray(self._force_jvp(u1j, z1j, jnp.asarray(Sus + ck * x), self._dE))
+        r = -(const + Mg @ x + F)
+        # force scale per column: the damping-force and static-force derivatives, the E column at least its
+        # elastic force at the start; an absolute floor of 1e-12 of the weight (a column still all zero)
+        scale = np.maximum.reduce([self._sens_floor, np.linalg.norm(const, axis=0), np.linalg.norm(F, axis=0)])
+        tol = self.sensitivity_rtol * scale
+        zr = S.solve(r)
+        p, rz = zr.copy(), np.sum(r * zr, 0)
+        for it in range(1, 41):
+            act = np.flatnonzero(np.linalg.norm(r, axis=0) > tol)  # the columns still iterating
+            if act.size == 0:
+                break
+            if it == 8 and own:  # slow: an iteration matrix at u1 for this and the next steps, CG restarted
+                K = self.model.pattern.symmetric_csc(self.model.tangent_values(u1j, self.material, z1j))
+                S = self._Ss = self._solver.factorize((Mg + ck * K).tocsc())
+                zr = S.solve(r)
+                p, rz = zr.copy(), np.sum(r * zr, 0)
+            pa = p[:, act]
+            Ap = Mg @ pa + np.asarray(self._force_jvp(u1j, z1j, jnp.asarray(ck * pa), zero_E[act]))
+            pAp = np.sum(pa * Ap, 0)
+            step = np.where(pAp > 0, rz[act] / np.where(pAp > 0, pAp, 1.0), 0.0)
+            x[:, act] += step * pa
+            r[:, act] -= step * Ap
+            za = S.solve(r[:, act])
+            rz_new = np.sum(r[:, act] * za, 0)
+            p[:, act] = za + (rz_new / np.where(rz[act] != 0, rz[act], 1.0)) * pa
+            rz[act] = rz_new
+        else:
+            raise ConvergenceError(f"sensitivity solve did not converge at step {self._k}: relative residual "
+                                   f"{float(np.max(np.linalg.norm(r, axis=0) / scale)):.2e} after 40 iterations")
+        Su1, Sv1 = scheme.correct(h, Sus, Svs, x)
+        return (Su1, Sv1, x), it - 1
+
     def run(self, schedule: PressureSchedule, duration: float, *, initial="equilibrium", u0=None, v0=None,
-            stride: int | None = None, progress: bool = False, feedback=None) -> Trajectory:
+            stride: int | None = None, progress: bool = False, feedback=None, sensitivities=None) -> Trajectory:
         """Integrate over ``duration`` s. ``initial``: "equilibrium" (static equilibrium under gravity and z(0)),
         "rest" (undeformed, released under gravity), or give ``u0``/``v0`` (free displacements / velocities).
-        ``feedback(t, markers) -> z``: closed loop, as in :meth:`LinearSimulator.run`."""
+        ``feedback(t, markers) -> z``: closed loop, as in :meth:`LinearSimulator.run`.
+
+        ``sensitivities``: names from ("alpha", "beta", "young_modulus"): the trajectory also carries d markers /
+        d log p, the tangent-linear model of the discrete steps (exact derivative of their converged solution, the
+        reference equilibrium's and the initial equilibrium's dependence on E included; D's beta K0 moves with E
+        through K0). Costs one batched Hessian-vector product and solve per iteration, ~3-5 iterations per step
+        (relative residual ``sensitivity_rtol``, default 1e-4). Open loop only."""
         t_start = time.perf_counter()
         model = self.model
         _check_schedule(schedule, model.cavity_names)
@@ -370,6 +500,7 @@ class NonlinearSimulator:
         h = self.dt
         times = np.arange(nsteps + 1) * h
         Z = schedule.sample(times)
+        u0_given = u0 is not None
         if u0 is None:
             if initial == "equilibrium":
                 u0 = solve_equilibrium(model, self.material, Z[0], np.asarray(self.g), u0=self.reference_u).u
@@ -382,6 +513,31 @@ class NonlinearSimulator:
         a = -self._Mf.solve(self.D @ v + self.static_residual(u, Z[0]))
         Y = np.empty((nsteps + 1, len(model.marker_names), 3))
         Y[0] = np.asarray(model.marker_positions(jnp.asarray(u)))
+        sens = dY = sens_its = None
+        if sensitivities:
+            if feedback is not None:
+                raise SoftjaxError("sensitivities are for open-loop runs (no feedback)")
+            names = self._sensitivity_setup(sensitivities)
+            P = len(names)
+            Su = np.zeros((model.n, P))
+            if initial == "equilibrium" and not u0_given:
+                # d u0 / d log E = -K(u0)^-1 dr/dlogE; then a0's derivative vanishes (r(u0) = 0 for all E)
+                uj, zj = jnp.asarray(u), jnp.asarray(Z[0])
+                fE = np.asarray(self._force_jvp(uj, zj, jnp.zeros((model.n, P)), self._dE))
+                if np.any(fE):
+                    K = self.model.pattern.symmetric_csc(self.model.tangent_values(uj, self.material, zj))
+                    Su = -self._solver.factorize(K).solve(fE)
+            Sv = np.zeros((model.n, P))
+            Sa = -self._Mf.solve(np.asarray(self._force_jvp(jnp.asarray(u), jnp.asarray(Z[0]), jnp.asarray(Su),
+                                                            self._dE)) + np.stack([m @ v for m in self._dD], 1))
+            sens = (Su, Sv, Sa)
+            fE0 = np.linalg.norm(np.asarray(self._force_jvp(jnp.asarray(u), jnp.asarray(Z[0]),
+                                                            jnp.zeros((model.n, P)), self._dE)), axis=0)
+            self._sens_floor = np.maximum(fE0, 1e-12 * self.f_scale)
+            dY = np.empty(Y.shape + (P,))
+            dY[0] = np.asarray(self._marker_jvp(jnp.asarray(u), jnp.asarray(Su)))
+            sens_its = np.zeros(nsteps + 1, dtype=np.int32)
+            self._Ss = self.S
         iters = np.zeros(nsteps + 1, dtype=np.int32)
         keep, refac, since_refac = [], 0, 0
         bar = _progress(nsteps, progress, "nonlinear")
@@ -392,6 +548,7 @@ class NonlinearSimulator:
             z1 = Z[k]
             self._k = k
             ok, it, refreshed, (u1, v1, a1), cause, r_refac = self._step(u, v, a, z1, h, since_refac)
+            substeps = None
             refac += r_refac
             if r_refac:
                 since_refac = 0
@@ -410,6 +567,7 @@ class NonlinearSimulator:
                     it += it2
                     refac += r2
                     n_sub *= 2
+                    substeps = self._substeps if ok else None
                 refreshed = True
                 if not ok:
                     partial = Trajectory(times[:k], Y[:k], list(model.marker_names), "nonlinear", self.integrator,
@@ -421,6 +579,14 @@ class NonlinearSimulator:
                 self._refactor(u1, z1)  # the original step size again from here on
                 refac += 1
             iters[k] = it
+            if sens is not None:
+                if substeps is None:  # the step as taken (its iteration matrix: the primal's or the sensitivities')
+                    sens, sens_its[k] = self._sensitivity_step(sens, self.scheme, h, self._Mg, self._Ss, u1, v1, z1)
+                else:
+                    for sch, hs, (Mg_s, S_s), (us1, vs1) in substeps:
+                        sens, n_it = self._sensitivity_step(sens, sch, hs, Mg_s, S_s, us1, vs1, z1, own=False)
+                        sens_its[k] += n_it
+                dY[k] = np.asarray(self._marker_jvp(jnp.asarray(u1), jnp.asarray(sens[0])))
             u, v, a = u1, v1, a1
             since_refac += 1
             if it >= self._refac_iters and since_refac >= self._refac_gap and not refreshed:
@@ -443,5 +609,6 @@ class NonlinearSimulator:
             states_v=np.array([s[2] for s in keep]) if keep else None,
             state_times=np.array([s[0] for s in keep]) if keep else None,
             newton_iterations=iters, refactorizations=refac, seconds=time.perf_counter() - t_start,
-            substep_retries=retries,
+            substep_retries=retries, marker_sensitivities=dY,
+            sensitivity_names=tuple(sensitivities) if sensitivities else (), sensitivity_iterations=sens_its,
         )

@@ -118,6 +118,43 @@ def test_nonlinear_model_loss_gradient_matches_finite_differences(cube):
 
 
 
+def test_nonlinear_sensitivities_match_central_differences(cube):
+    """:meth:`softjax.NonlinearSimulator.run`'s ``sensitivities`` (the tangent-linear model of the discrete steps,
+    the reference and initial equilibria's dependence on E included) vs central differences of runs converged to
+    rtol 1e-10, on a large inflation of the cube started from its pressurised equilibrium; the markers of the run
+    are those of the run without sensitivities."""
+    r = cube.robot
+    sch = _schedule(cube, 0.5, 1.8e3)
+    p0 = {"alpha": r.rayleigh_alpha, "beta": r.rayleigh_beta, "young_modulus": r.young_modulus}
+    names = ("alpha", "beta", "young_modulus")
+
+    def run(p, sens=None, sens_rtol=None, **kw):
+        mat = sj.Material(p["young_modulus"], r.poisson_ratio, r.density)
+        nl = sj.NonlinearSimulator(cube, 5e-4, material=mat, alpha=p["alpha"], beta=p["beta"], **kw)
+        nl.sensitivity_rtol = sens_rtol or nl.sensitivity_rtol
+        return nl.run(sch, 0.4, sensitivities=sens)
+
+    tr = run(p0, names)  # the default sensitivity_rtol (1e-4)
+    tight = run(p0, names, sens_rtol=1e-9)  # the method itself: the solves converged to round-off
+    assert tr.sensitivity_names == names and tr.marker_sensitivities.shape == tr.markers.shape + (3,)
+    np.testing.assert_array_equal(tr.markers, run(p0).markers)
+    assert tr.sensitivity_iterations[1:].max() <= 10
+    h = 1e-4
+    for j, k in enumerate(names):
+        up = run(dict(p0, **{k: p0[k] * np.exp(h)}), rtol=1e-10, utol=0).markers
+        dn = run(dict(p0, **{k: p0[k] * np.exp(-h)}), rtol=1e-10, utol=0).markers
+        fd = (up - dn) / (2 * h)
+        scale = np.abs(fd).max()
+        err = np.abs(tight.marker_sensitivities[..., j] - fd).max() / scale
+        err_default = np.abs(tr.marker_sensitivities[..., j] - fd).max() / scale
+        print(f"{k}: max |d markers / d log p| {scale * 1e3:.4g} mm, relative error {err:.1e} "
+              f"(default sensitivity_rtol: {err_default:.1e})")
+        assert err < 1e-5, (k, err)
+        assert err_default < 1e-3, (k, err_default)
+    with pytest.raises(sj.SoftjaxError, match="sensitivities"):
+        run(p0, ("alpha", "poisson_ratio"))
+
+
 def test_corrected_surrogate_is_first_order_in_the_parameters(cube):
     """After :meth:`Simulation.correct_at` the surrogate equals the nonlinear model at the correction point and
     differs from it by O(delta^2) at log p + delta (the defect alone, zeroth order: O(delta)), on a large
@@ -148,6 +185,20 @@ def test_corrected_surrogate_is_first_order_in_the_parameters(cube):
     assert err1[0] / err1[1] > 3.0  # second-order remainder (4 in the limit)
     assert err0[0] / err0[1] < 2.5  # the zeroth-order correction leaves a first-order error
     assert err1[1] < 0.2 * err0[1]
+    # the "linear" (Gauss-Newton) form: y_nl(theta_k) + J_nl (log p - log p_k), the same slopes, no reduced model
+    sim.surrogate = "linear"
+    sim.correct_at(p0)
+    assert sim.basis.V is None
+    np.testing.assert_allclose(np.asarray(sim.jitted(p0, sim.basis)[0][0]), np.asarray(Y_nl), atol=1e-12)
+    errl = []
+    for delta in (0.1, 0.05):
+        ph = {k: v * float(np.exp(direction[k] * delta)) for k, v in p0.items()}
+        errl.append(np.abs(np.asarray(sim.jitted(ph, sim.basis)[0][0]) - np.asarray(sim.nonlinear(ph)[0][0])).max())
+    print(f"linear surrogate error / motion at delta 0.1, 0.05: {errl[0] / motion:.2e}, {errl[1] / motion:.2e}")
+    assert errl[0] / errl[1] > 3.0
+    with pytest.raises(sj.SoftjaxError, match="form"):
+        sim.surrogate = "reduced"
+        sim.correct_at(p0, jacobian=False)
 
 
 class _TrustMock:
@@ -170,7 +221,7 @@ class _TrustMock:
         exact = self.corrections and self.corrections[-1][0] == phys["young_modulus"]
         return self.nonlinear(phys) if exact else "surrogate"
 
-    def nonlinear(self, phys):
+    def nonlinear(self, phys, jacobian=False):
         return ("nonlinear", phys["young_modulus"])
 
     def correct_at(self, phys, base=None, jacobian=True):
@@ -233,3 +284,16 @@ def test_trust_region_steps_accept_reject_and_converge():
     m.nl_loss[round(float(np.exp(anchor + 1e-6)), 9)] = run.trust["loss"] + 1e-12
     assert _end_of_corrected_round(run, m, m, stop, True)
     assert run.converged and float(run.theta[0]) == anchor and not run.rounds[-1]["accepted"]
+    # with the sample count known: a larger step whose predicted chi^2 decrease is < chi2_tol ends the fit
+    # (loss 3.04 mm^2 over 1000 samples: chi^2 decrease = 1000 * (3.04 - 3.03999) / 3.04 = 3.3e-3 < 0.01)
+    m.n_total = 1000
+    anchor = float(run.theta[0])
+    run.theta, m.pred_loss = np.array([anchor + 0.01]), run.trust["loss"] - 1e-5
+    m.nl_loss[round(float(np.exp(anchor + 0.01)), 9)] = run.trust["loss"] - 1e-5
+    assert _end_of_corrected_round(run, m, m, stop, True)
+    assert run.converged and run.trust["steps"][-1]["predicted_chi2_decrease"] == pytest.approx(1e-2 / 3.04, rel=1e-3)
+    # ... and one worth more (chi^2 decrease 3.3) does not
+    anchor = float(run.theta[0])
+    run.theta, m.pred_loss = np.array([anchor + 0.01]), run.trust["loss"] - 1e-2
+    m.nl_loss[round(float(np.exp(anchor + 0.01)), 9)] = run.trust["loss"] - 1e-2
+    assert not _end_of_corrected_round(run, m, m, stop, True)
