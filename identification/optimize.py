@@ -332,8 +332,8 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
     if accepted:
         if (getattr(sim, "surrogate_policy", "reduced") == "auto" and sim.surrogate == "reduced"
                 and act_dec < 0.2 * tr["loss"]):
-            # the end game: the nonlinear model's own Gauss-Newton model from here on (the reduced model's
-            # curvature undershot alpha's steps on the arm by ~20 % a round, measured)
+            # the end game: the nonlinear model's own Gauss-Newton model from here on (with the reduced model's
+            # curvature the rounds crept up on alpha on the arm, 0.039 -> 0.047 -> 0.057 -> 0.064 -> 0.065: measured)
             sim.surrogate = "linear"
             log.info("round %d: the loss fell by %.3g %%: the linear (Gauss-Newton) surrogate from here on",
                      run.round, 100 * act_dec / tr["loss"])
