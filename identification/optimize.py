@@ -277,13 +277,14 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
     """"corrected": the trust-region step at the end of a round; whether the fit is over.
 
     The first correction point is the start (:func:`start_trust_region`). Each round minimises the surrogate
-    (equal to the nonlinear model in value and slope at the correction point) within the box; one
-    nonlinear simulation at the proposed point gives the actual loss: accepted when it decreases (the correction
-    rebuilt there, one simulation per parameter more; the radius doubled when the prediction held, rho > 0.75, at
-    the box, halved when rho < 0.25), otherwise rejected (the radius cut to a quarter of the step, the round repeated
-    from the correction point). Converged: a proposed step that moves every parameter by less than ``round_rtol``
-    (the nonlinear model's stationary point, J_nl^T r = 0; the estimate is the proposed point if accepted, else the
-    correction point)."""
+    (equal to the nonlinear model in value and slope at the correction point) within the box; one nonlinear
+    simulation at the proposed point, with its sensitivities, gives the actual loss: accepted when it decreases (the
+    correction rebuilt there from that simulation; with ``surrogate_policy`` "auto" in the Gauss-Newton form once
+    a step cut the loss by < 20 %; the radius doubled when the prediction held, rho > 0.75, at the box, halved when
+    rho < 0.25), otherwise rejected (the radius cut to a quarter of the step, the round repeated from the
+    correction point). Converged: an accepted step whose predicted chi^2 decrease is <= ``chi2_tol``, or a proposed
+    step that moves every parameter by less than ``round_rtol`` (the nonlinear model's stationary point,
+    J_nl^T r = 0; the estimate is the proposed point if accepted, else the correction point)."""
     problem = objective.problem
     fit = problem.space.fit
     if run.stopped:  # a line search without decrease ends the round (near the surrogate's optimum), not the fit

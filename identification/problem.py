@@ -131,7 +131,8 @@ class Corrected(NamedTuple):
     """The "corrected" simulator's basis: the reduced basis ``V``, per recording the defect of the nonlinear model
     at the correction point (markers ``c``, rates ``cd``, each (T+1, k, 3)) and its first-order change with the
     fitted parameters (``D``, ``Dd``: (T+1, k, 3, p) per unit log p), the point (``anchor``: log p of the fitted
-    parameters) and the trust region of the current round (``lo``, ``hi``: bounds on log p)."""
+    parameters) and the trust region of the current round (``lo``, ``hi``: bounds on log p). The "linear"
+    (Gauss-Newton) form has ``V`` None, ``c`` = y_nl(theta_k) itself and ``D`` = J_nl."""
 
     V: Array
     defects: list
@@ -207,7 +208,7 @@ class Simulation:
                 Z = r.pressures.sample(np.arange(T + 1) * dt)
             self.inputs.append((jnp.asarray(Z), T))
         self.basis = self.rollout.V if self.reduced else None  # the current reduced basis (rebuilt between rounds)
-        if self.corrected:  # no correction until the first nonlinear simulation (the E grid uses y_red only)
+        if self.corrected:  # no correction until the first one (:meth:`correct_at`, at the fit's start)
             k, p = len(model.marker_names), len(self.fit)
             zero = [(jnp.zeros((T + 1, k, 3)),) * 2 + (jnp.zeros((T + 1, k, 3, p)),) * 2 for _, T in self.inputs]
             self.basis = Corrected(self.basis, zero, jnp.zeros(p), jnp.full(p, -jnp.inf), jnp.full(p, jnp.inf))
@@ -279,7 +280,9 @@ class Simulation:
         if sens:
             J = self.nonlinear_jacobian(phys)
             if not linear:
-                h = 1e-3  # the reduced model is smooth (no iterations): central differences, error ~h^2 / 6
+                # central differences: the reduced rollout is a custom_vjp (no forward mode), and reverse mode
+                # would need one pass per output; the model is smooth (no iterations): error ~h^2 / 6
+                h = 1e-3
                 cols = []
                 for k in self.fit:
                     up = self._reduced_jit(dict(phys, **{k: phys[k] * float(np.exp(h))}), V)

@@ -520,20 +520,19 @@ class NonlinearSimulator:
             names = self._sensitivity_setup(sensitivities)
             P = len(names)
             Su = np.zeros((model.n, P))
+            uj, zj = jnp.asarray(u), jnp.asarray(Z[0])
+            fE = np.asarray(self._force_jvp(uj, zj, jnp.zeros((model.n, P)), self._dE))  # dr/dlog p at u0
+            # the sensitivity solves' force floor: the E column's elastic force at the start, 1e-12 of the weight
+            self._sens_floor = np.maximum(np.linalg.norm(fE, axis=0), 1e-12 * self.f_scale)
             if initial == "equilibrium" and not u0_given:
                 # d u0 / d log E = -K(u0)^-1 dr/dlogE; then a0's derivative vanishes (r(u0) = 0 for all E)
-                uj, zj = jnp.asarray(u), jnp.asarray(Z[0])
-                fE = np.asarray(self._force_jvp(uj, zj, jnp.zeros((model.n, P)), self._dE))
                 if np.any(fE):
                     K = self.model.pattern.symmetric_csc(self.model.tangent_values(uj, self.material, zj))
                     Su = -self._solver.factorize(K).solve(fE)
             Sv = np.zeros((model.n, P))
-            Sa = -self._Mf.solve(np.asarray(self._force_jvp(jnp.asarray(u), jnp.asarray(Z[0]), jnp.asarray(Su),
-                                                            self._dE)) + np.stack([m @ v for m in self._dD], 1))
+            Sa = -self._Mf.solve(np.asarray(self._force_jvp(uj, zj, jnp.asarray(Su), self._dE))
+                                 + np.stack([m @ v for m in self._dD], 1))
             sens = (Su, Sv, Sa)
-            fE0 = np.linalg.norm(np.asarray(self._force_jvp(jnp.asarray(u), jnp.asarray(Z[0]),
-                                                            jnp.zeros((model.n, P)), self._dE)), axis=0)
-            self._sens_floor = np.maximum(fE0, 1e-12 * self.f_scale)
             dY = np.empty(Y.shape + (P,))
             dY[0] = np.asarray(self._marker_jvp(jnp.asarray(u), jnp.asarray(Su)))
             sens_its = np.zeros(nsteps + 1, dtype=np.int32)
