@@ -177,10 +177,16 @@ class ExperimentDesign:
 
 def design_experiment(model, duration: float, *, valve_bandwidth_hz: float = 15.0, amplitude_fraction: float = 0.1,
                       fit=PARAMETERS, noise_m: float = 2e-4, rate: float = 120.0, dt: float = 0.01,
-                      cavities=None, seed: int = 0, n_modes: int = 16, progress: bool = False) -> ExperimentDesign:
+                      cavities=None, seed: int = 0, n_modes: int = 16, progress: bool = False,
+                      max_correlation: float = 0.9) -> ExperimentDesign:
     """Propose the pressure schedule (steps, multisines or chirps within ``amplitude_fraction`` x the smallest
     max_pressure and up to ``valve_bandwidth_hz``) that minimises the predicted relative Cramér–Rao sigma of the
-    worst-determined fitted parameter, among candidates whose |correlation| stays <= 0.95 where possible."""
+    worst-determined fitted parameter, among candidates whose predicted |correlation| stays <= ``max_correlation``
+    where possible (else <= 0.95, else any). The prediction is the linearized model's; 0.9 leaves a margin below
+    the 0.95 line of "not identifiable" for the nonlinear model's correlation on large motions (measured on
+    arm_coarse at 80 % of max_pressure: predicted -0.948, the nonlinear fit's own -0.950)."""
+    if not 0 < max_correlation < 1:
+        raise SoftjaxError(f"max_correlation must be in (0, 1), got {max_correlation}")
     if duration <= 0:
         raise SoftjaxError(f"duration must be > 0 s, got {duration}")
     if not 0 < amplitude_fraction <= 1:
@@ -224,7 +230,8 @@ def design_experiment(model, duration: float, *, valve_bandwidth_hz: float = 15.
 
     def score(item):
         _, _, p = item
-        return (len(p["not_identifiable"]) > 0, max(p["std"].values()))
+        worst = max((abs(v) for v in p["correlation"].values()), default=0.0)
+        return (len(p["not_identifiable"]) > 0, worst > max_correlation, max(p["std"].values()))
 
     best = min(results, key=score)
     return ExperimentDesign(best[1], best[0], best[2], results[0][2], [(n, p) for n, _, p in results])

@@ -172,7 +172,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                    ftol: float = 1e-7, bounds: dict | None = None, checkpoint=None, progress: bool = True,
                    compute_std: bool = True, n_modes: int = 16, max_rounds: int | None = None,
                    round_rtol: float | None = None, nonlinear_dt: float | None = None,
-                   surrogate: str = "auto") -> FitResult:
+                   surrogate: str = "auto", coarse_start: bool = True) -> FitResult:
     """Fit ``fit`` (subset of alpha, beta, young_modulus) to ``recordings`` (list of :class:`Recording`).
 
     ``initial``: starting values (default: the robot's). ``frame``: "auto" or "fit" (the closed-form optimal rigid
@@ -192,7 +192,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     less than ``round_rtol``: the nonlinear model's own least-squares estimate and Fisher covariance; see
     :class:`~identification.problem.Simulation` and :mod:`identification.optimize`). Its derivatives are the
     nonlinear simulator's sensitivities; ``surrogate`` "auto" (the reduced model's curvature while a round cuts the
-    nonlinear loss by more than 20 %, then the nonlinear model's Gauss-Newton model), "reduced" or "linear".
+    nonlinear loss by more than 20 %, then the nonlinear model's Gauss-Newton model), "reduced" or "linear";
+    ``coarse_start``: the first rounds' simulations at the fit's dt, then (once they stall) at ``nonlinear_dt``.
     ``max_rounds`` / ``round_rtol`` default to 4 / 1e-3, for "corrected" to 15 / 1e-4.
     """
     t_start = time.perf_counter()
@@ -215,7 +216,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     max_rounds = (15 if corrected else 4) if max_rounds is None else max_rounds
     round_rtol = (1e-4 if corrected else 1e-3) if round_rtol is None else round_rtol
     sim = Simulation(model, recs, offs, p0, simulator=simulator, dt=dt, integrator=integrator, n_modes=n_modes,
-                     max_offset=max_offset, nonlinear_dt=nonlinear_dt, fit=fit, surrogate=surrogate)
+                     max_offset=max_offset, nonlinear_dt=nonlinear_dt, fit=fit, surrogate=surrogate,
+                     coarse_start=coarse_start)
     lap("setup (reduced basis)" if sim.reduced else "setup")
 
     # ---- starting values: E from a coarse grid (when fitted), then frame and offset per recording
@@ -242,7 +244,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     objective = WhitenedLoss(problem, sim0)
     descent = Descent(objective, optimizer, learning_rate, objective.L0)
     settings = (tuple(fit), dt, integrator, simulator, frame, str(offs), fit_time_offset, optimizer, tuple(
-        sorted(p0.items())), n_modes if sim.reduced else None)
+        sorted(p0.items())), n_modes if sim.reduced else None) + ((sim.fine_dt, coarse_start, surrogate) if corrected
+                                                                 else ())
     run = optimize(objective, descent, sim, Stopping(max_iter, gtol, ftol, max_rounds, round_rtol),
                    Checkpoint(checkpoint, signature(recs, settings)), progress=progress, t_start=t_start)
     if run.at_bounds:

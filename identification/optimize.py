@@ -167,9 +167,10 @@ class Descent:
 class Stopping:
     """When the optimizer stops: ``max_iter`` iterations in all; a round ends when the gradient's max norm is
     <= ``gtol`` (1 + loss) or the relative loss change stays below ``ftol`` twice; at most ``max_rounds`` rounds,
-    done when the parameters moved by less than ``round_rtol`` over one ("corrected": over an accepted step, or
-    an accepted step whose predicted chi^2 decrease is <= ``chi2_tol``, i.e. a step of < sqrt(chi2_tol) standard
-    deviations in the Mahalanobis norm of the Fisher covariance)."""
+    done when the parameters moved by less than ``round_rtol`` over one ("corrected": a proposed step that moves
+    them by less, or whose predicted chi^2 decrease is <= ``chi2_tol``, i.e. a step of < sqrt(chi2_tol) standard
+    deviations in the Mahalanobis norm of the Fisher covariance: the correction point is the estimate, the
+    proposal is not simulated)."""
 
     max_iter: int
     gtol: float
@@ -185,6 +186,9 @@ def _resume(run: OptimizerRun, saved: dict, sim) -> None:
     run.history, run.it = saved["history"], saved["it"]
     run.round, run.basis_at = saved.get("round", 1), saved.get("basis_at")
     run.trust = saved.get("trust")
+    if getattr(sim, "corrected", False) and run.trust is not None:  # the step size and surrogate form it was at
+        sim.nonlinear_dt = run.trust.get("nonlinear_dt") or sim.nonlinear_dt
+        sim.surrogate = run.trust.get("surrogate") or sim.surrogate
     if sim.reduced and run.basis_at is not None:
         sim.rebuild_basis(run.basis_at)
         if run.trust is not None:
@@ -265,7 +269,8 @@ def start_trust_region(run: OptimizerRun, objective, sim, stop: Stopping) -> Non
     sim.correct_at(cur)
     th = objective.to_theta(run.theta)
     actual = float(objective.problem.loss_of_jit(sim.jitted(cur, sim.basis), th))
-    run.trust = {"radius": stop.trust_radius, "phi": np.asarray(run.theta), "loss": actual, "steps": []}
+    run.trust = {"radius": stop.trust_radius, "phi": np.asarray(run.theta), "loss": actual, "steps": [],
+                 "nonlinear_dt": getattr(sim, "nonlinear_dt", None), "surrogate": getattr(sim, "surrogate", None)}
     run.basis_at = cur
     run.rounds.append({"round": 0, "iterations": run.it, **{k: cur[k] for k in objective.problem.space.fit},
                        "nonlinear_loss_mm2": actual, "accepted": True})
@@ -282,9 +287,13 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
     correction rebuilt there from that simulation; with ``surrogate_policy`` "auto" in the Gauss-Newton form once
     a step cut the loss by < 20 %; the radius doubled when the prediction held, rho > 0.75, at the box, halved when
     rho < 0.25), otherwise rejected (the radius cut to a quarter of the step, the round repeated from the
-    correction point). Converged: an accepted step whose predicted chi^2 decrease is <= ``chi2_tol``, or a proposed
-    step that moves every parameter by less than ``round_rtol`` (the nonlinear model's stationary point,
-    J_nl^T r = 0; the estimate is the proposed point if accepted, else the correction point)."""
+    correction point). Converged: a proposed step whose predicted chi^2 decrease is <= ``chi2_tol`` or that moves
+    every parameter by less than ``round_rtol``: the correction point is the estimate (the nonlinear model's
+    stationary point, J_nl^T r = 0, to < 0.1 sigma), not simulated again.
+
+    With the simulation's coarse start (``sim.coarse``: the nonlinear steps at the fit's dt), the first such stop,
+    or an accepted step cutting the loss by < 20 %, switches to the fine step instead (:func:`_refine`): one
+    simulation at the correction point there, and the rounds go on."""
     problem = objective.problem
     fit = problem.space.fit
     if run.stopped:  # a line search without decrease ends the round (near the surrogate's optimum), not the fit
@@ -298,44 +307,57 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
     entry = {"round": run.round, "iterations": run.it, **{k: cur[k] for k in fit}}
     tr = run.trust
     ref = run.basis_at
-    base = sim.nonlinear(cur, jacobian=getattr(sim, "derivatives", "") == "sensitivities")  # for the next correction
-    actual = float(loss(base, th))
+    jac = getattr(sim, "derivatives", "") == "sensitivities"
     step = max(abs(np.log(cur[k] / ref[k])) for k in fit)
     moved = max(abs(cur[k] / ref[k] - 1) for k in fit)
-    pred_dec, act_dec = tr["loss"] - predicted, tr["loss"] - actual
-    rho = act_dec / pred_dec if pred_dec > 0 else (1.0 if act_dec >= 0 else -np.inf)
-    accepted = actual <= tr["loss"]
+    pred_dec = tr["loss"] - predicted
     # the predicted decrease in chi^2 units (sum r^2 / s^2 with the noise variance s^2 ~ the loss per sample): for
     # a Gauss-Newton step, the squared Mahalanobis length of the step in the Fisher covariance
     n_total = getattr(problem, "n_total", None)
     chi2 = float(pred_dec * n_total / tr["loss"]) if (n_total and tr["loss"] > 0) else float("inf")
+    coarse = bool(getattr(sim, "coarse", False))
+    if moved <= stop.round_rtol or chi2 <= stop.chi2_tol:
+        # the surrogate (exact in value and slope at the correction point) proposes a step worth < sqrt(chi2_tol)
+        # sigma, or none: the correction point is the estimate at this step size, no simulation needed
+        run.theta = jnp.asarray(tr["phi"])
+        run.at_bounds = objective.at_bounds(run.theta)
+        run.rounds.append(dict(entry, proposed_only=True, predicted_chi2_decrease=chi2))
+        tr["steps"].append({"round": run.round, **{k: cur[k] for k in fit}, "predicted_loss_mm2": predicted,
+                            "predicted_chi2_decrease": chi2, "simulated": False})
+        if coarse:  # the end game at the fine step from this point
+            _refine(run, objective, sim, ref, "the coarse step's estimate (proposed step: chi^2 decrease "
+                                               f"{chi2:.3g})")
+            return _next_round(run, sim, stop)
+        log.info("round %d: proposed step worth chi^2 %.3g (moved %.2g): converged at the correction point",
+                 run.round, chi2, moved)
+        if getattr(sim, "surrogate", "reduced") == "linear":  # the reported model in the reduced form
+            sim.surrogate = "reduced"
+            sim.correct_at(ref, sim.nonlinear(ref, jacobian=jac))  # cached: no simulation
+        run.converged = round_done and not run.at_bounds
+        return True
+    base = sim.nonlinear(cur, jacobian=jac)  # for the next correction
+    actual = float(loss(base, th))
+    act_dec = tr["loss"] - actual
+    rho = act_dec / pred_dec if pred_dec > 0 else (1.0 if act_dec >= 0 else -np.inf)
+    accepted = actual <= tr["loss"]
     tr["steps"].append({"round": run.round, **{k: cur[k] for k in fit}, "nonlinear_loss_mm2": actual,
                         "predicted_loss_mm2": predicted, "rho": float(rho), "accepted": bool(accepted),
-                        "predicted_chi2_decrease": chi2})
+                        "predicted_chi2_decrease": chi2, "simulated": True, "nonlinear_dt": sim.nonlinear_dt})
     run.rounds.append(dict(entry, nonlinear_loss_mm2=actual, accepted=bool(accepted)))
     log.info("round %d: %s, nonlinear loss %.6g mm^2 (predicted %.6g, at the point %.6g; chi^2 decrease %.3g), "
              "rho %.3g, %s; radius %.3g", run.round, ", ".join(f"{k} {cur[k]:.6g}" for k in fit), actual, predicted,
              tr["loss"], chi2, rho, "accepted" if accepted else "rejected", tr["radius"])
-    if moved <= stop.round_rtol or (accepted and chi2 <= stop.chi2_tol):  # converged
-        if accepted:  # the reported model: the nonlinear one at the estimate, in the reduced form (std_details)
-            if getattr(sim, "surrogate", "reduced") == "linear":
-                sim.surrogate = "reduced"
-                sim.correct_at(cur, base)  # the sensitivities of ``base`` are kept: no simulation
-            else:
-                sim.correct_at(cur, base, jacobian=False)
-            run.basis_at = cur
-            tr.update(loss=actual, phi=np.asarray(run.theta))
-        else:  # a step below the tolerance rejected by the loss's round-off: the estimate is the point itself
-            run.theta = jnp.asarray(tr["phi"])
-            run.at_bounds = objective.at_bounds(run.theta)
-        run.converged = round_done and not run.at_bounds
-        return True
+    if accepted and coarse and act_dec < 0.2 * tr["loss"]:
+        # the coarse step's rounds have stalled: the end game at the fine step from the accepted point
+        run.basis_at = cur
+        _refine(run, objective, sim, cur, f"the loss fell by {100 * act_dec / tr['loss']:.3g} %")
+        return _next_round(run, sim, stop)
     if accepted:
         if (getattr(sim, "surrogate_policy", "reduced") == "auto" and sim.surrogate == "reduced"
                 and act_dec < 0.2 * tr["loss"]):
             # the end game: the nonlinear model's own Gauss-Newton model from here on (with the reduced model's
             # curvature the rounds crept up on alpha on the arm, 0.039 -> 0.047 -> 0.057 -> 0.064 -> 0.065: measured)
-            sim.surrogate = "linear"
+            sim.surrogate = tr["surrogate"] = "linear"
             log.info("round %d: the loss fell by %.3g %%: the linear (Gauss-Newton) surrogate from here on",
                      run.round, 100 * act_dec / tr["loss"])
         sim.correct_at(cur, base)
@@ -351,12 +373,39 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
         if tr["radius"] < stop.round_rtol:
             run.stopped = (f"trust region collapsed (radius {tr['radius']:.2g} in log p): the surrogate "
                            "predicts no decrease the nonlinear model confirms")
+    return _next_round(run, sim, stop)
+
+
+def _next_round(run: OptimizerRun, sim, stop: Stopping) -> bool:
+    """"corrected": the next round's box, or the end of the fit (out of rounds / iterations, or stopped)."""
     if run.it >= stop.max_iter or run.round >= stop.max_rounds or run.stopped:
         run.converged = False
         return True
     _set_trust_region(sim, run)
     run.round, run.small = run.round + 1, 0
     return False
+
+
+def _refine(run: OptimizerRun, objective, sim, phys: dict, why: str) -> None:
+    """"corrected": the switch from the coarse start step to the fine step at ``phys`` (the current correction
+    point, ``run.basis_at``): one simulation there at the fine step (with sensitivities) becomes the correction,
+    the trust region's loss is its loss; with the "auto" surrogate the Gauss-Newton form from here on (the coarse
+    rounds' estimate is near the fine one: what is left is the time-step error, mostly in alpha)."""
+    sim.refine()
+    if getattr(sim, "surrogate_policy", "reduced") == "auto":
+        sim.surrogate = "linear"
+    sim.correct_at(phys)
+    tr = run.trust
+    th = objective.to_theta(run.theta)
+    tr["loss"] = float(objective.problem.loss_of_jit(sim.jitted(phys, sim.basis), th))
+    tr["phi"] = np.asarray(run.theta)
+    tr["nonlinear_dt"], tr["surrogate"] = sim.nonlinear_dt, sim.surrogate
+    run.basis_at = phys
+    run.rounds.append({"round": run.round, "iterations": run.it, **{k: phys[k] for k in objective.problem.space.fit},
+                       "nonlinear_loss_mm2": tr["loss"], "accepted": True, "refined_to_dt": sim.nonlinear_dt})
+    log.info("round %d: %s: from here on the nonlinear step %.4g s%s; nonlinear loss there %.6g mm^2", run.round,
+             why, sim.nonlinear_dt, " and the linear (Gauss-Newton) surrogate" if sim.surrogate == "linear" else "",
+             tr["loss"])
 
 
 def optimize(objective, descent: Descent, sim, stop: Stopping, checkpoint: Checkpoint, *, progress: bool,

@@ -35,6 +35,9 @@ PARAMETERS = ("alpha", "beta", "young_modulus")
 
 # the presearch grid of E, as factors of the starting value (x/÷ 3)
 _E_FACTORS = (1 / 3, 1 / 2, 1 / 1.4, 1.0, 1.4, 2.0, 3.0)
+# "corrected": the grid's nonlinear simulations cover the first this many seconds of each recording (the arm's
+# designed recording: the pick is the same as over all 5 s, measured; 3.5 periods of its first mode)
+PRESEARCH_SECONDS = 1.5
 
 
 @dataclasses.dataclass
@@ -164,7 +167,8 @@ class Simulation:
 
     def __init__(self, model, recs, offsets, p0: dict, *, simulator: str, dt: float, integrator: str,
                  n_modes: int, max_offset: float, nonlinear_dt: float | None = None, fit=PARAMETERS,
-                 fd_step: float = 3e-3, derivatives: str = "sensitivities", surrogate: str = "auto"):
+                 fd_step: float = 3e-3, derivatives: str = "sensitivities", surrogate: str = "auto",
+                 coarse_start: bool = True):
         if simulator not in SIMULATORS:
             raise SoftjaxError(f"unknown simulator {simulator!r} ({', '.join(SIMULATORS)})")
         self.model = model
@@ -184,11 +188,14 @@ class Simulation:
         self.corrected = simulator == "corrected"
         self.reduced = simulator in ("reduced", "corrected")
         self.logs = [r.pressures for r in recs]
-        self.nonlinear_dt = (dt / 4 if nonlinear_dt is None else float(nonlinear_dt))
+        self.fine_dt = (dt / 4 if nonlinear_dt is None else float(nonlinear_dt))
         if self.corrected:
-            ratio = dt / self.nonlinear_dt
-            if not (self.nonlinear_dt > 0 and abs(ratio - round(ratio)) < 1e-9):
+            ratio = dt / self.fine_dt
+            if not (self.fine_dt > 0 and abs(ratio - round(ratio)) < 1e-9):
                 raise SoftjaxError(f"nonlinear_dt = {nonlinear_dt!r} s must divide the fit's dt = {dt} s")
+        # the nonlinear simulations' current step: with ``coarse_start`` the first rounds at the fit's dt (the
+        # trust region then compares losses at that step), the end game at ``fine_dt`` (:meth:`refine`)
+        self.nonlinear_dt = dt if (coarse_start and self.corrected and self.fine_dt < dt) else self.fine_dt
         self.nonlinear_seconds = 0.0  # time spent in the nonlinear simulations of the correction
         self.nonlinear_runs = 0  # nonlinear simulations (of all recordings) so far
         if self.reduced:
@@ -311,13 +318,14 @@ class Simulation:
         anchor = jnp.log(jnp.asarray([phys[k] for k in self.fit], jnp.float64))
         self.basis = Corrected(V, defects, anchor, self.basis.lo, self.basis.hi)
 
-    def nonlinear_markers(self, phys: dict, sensitivities: bool = False, *,
-                          step: float | None = None) -> tuple[list, list | None]:
+    def nonlinear_markers(self, phys: dict, sensitivities: bool = False, *, step: float | None = None,
+                          duration: float | None = None) -> tuple[list, list | None]:
         """Per recording the full-order nonlinear (markers, marker rates), each (T+1, k, 3), on the step grid (host
         :class:`softjax.NonlinearSimulator` at ``nonlinear_dt``, from the static equilibrium under the log's
         pressures at t = 0; the rates by central differences on the simulator's finer steps); with
         ``sensitivities`` also their derivatives in log p of ``fit`` (T+1, k, 3, P) (else None). ``step``: the
-        simulator's step instead of ``nonlinear_dt`` (a multiple of it dividing dt; the E presearch's coarse runs)."""
+        simulator's step instead of ``nonlinear_dt`` (a multiple of it dividing dt; the E presearch's coarse runs).
+        ``duration``: only the first ``duration`` s of each recording (the E presearch)."""
         import softjax as sj  # the host simulator (not part of the traced model)
 
         t0 = time.perf_counter()
@@ -329,6 +337,8 @@ class Simulation:
         stride = int(round(self.dt / h))
         out, jac = [], ([] if sensitivities else None)
         for log, (_, T) in zip(self.logs, self.inputs):
+            if duration is not None:
+                T = min(T, max(1, int(np.ceil(duration / self.dt))))
             tr = nl.run(log, T * self.dt, initial="equilibrium", sensitivities=self.fit if sensitivities else None)
             rate = np.gradient(tr.markers, h, axis=0)
             out.append((tr.markers[::stride][:T + 1], rate[::stride][:T + 1]))
@@ -339,8 +349,17 @@ class Simulation:
         self.nonlinear_runs += 1
         return out, jac
 
+    @property
+    def coarse(self) -> bool:
+        """"corrected": whether the nonlinear simulations still run at the coarse start step (the fit's dt)."""
+        return self.nonlinear_dt > self.fine_dt
+
+    def refine(self) -> None:
+        """From here on the nonlinear simulations at the fine step ``fine_dt`` (the end game)."""
+        self.nonlinear_dt = self.fine_dt
+
     def _cached(self, phys: dict, jacobian: bool):
-        key = tuple(float(phys[k]) for k in PARAMETERS)
+        key = tuple(float(phys[k]) for k in PARAMETERS) + (self.nonlinear_dt,)
         cache = self.__dict__.setdefault("_nonlinear_cache", {})
         if key not in cache or (jacobian and cache[key][1] is None):
             cache.pop(key, None)
@@ -362,7 +381,8 @@ class Simulation:
         return self._cached(phys, True)[1]
 
 
-def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_offset: float, frame: str):
+def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_offset: float, frame: str,
+                            presearch_seconds: float = PRESEARCH_SECONDS):
     """Coarse global start for E: on a lightly damped arm the loss is multimodal in E (the ringing's phase drifts
     with the frequency), and from a start off by ~2x the optimizer settles where the damping is maxed out to hide the
     phase error (measured: beta on its x10 bound); also the offset and frame estimates are biased by a wrong
@@ -371,7 +391,9 @@ def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_off
     "corrected": the grid is simulated by the nonlinear model (the reduced model's choice is biased on large
     motions: measured on the arm, x1.43 of the truth where the grid held the truth) at the fit's step dt (4x fewer
     steps than the correction's: the trapezoidal rule's frequency error (w dt)^2 / 12, 0.13 % at the arm's 2.4 Hz
-    at 120 Hz, is far below the grid's x1.4 spacing); a grid value whose nonlinear simulation fails is skipped.
+    at 120 Hz, is far below the grid's x1.4 spacing) over the first ``presearch_seconds`` of each recording; a grid
+    value whose nonlinear simulation fails is skipped. The returned simulation at the best E is then the whole
+    recordings' at the fit's current nonlinear step (with its sensitivities: the first correction's).
 
     Returns (best E, its simulation, the grid as [(E, rms of the frame/offset fit)])."""
     best = None
@@ -380,7 +402,8 @@ def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_off
         trial = dict(p0, young_modulus=p0["young_modulus"] * fac)
         if sim.corrected:
             try:
-                out = [(jnp.asarray(Y), jnp.asarray(Yd)) for Y, Yd in sim.nonlinear_markers(trial, step=sim.dt)[0]]
+                out = [(jnp.asarray(Y), jnp.asarray(Yd)) for Y, Yd in
+                       sim.nonlinear_markers(trial, step=sim.dt, duration=presearch_seconds)[0]]
             except SoftjaxError:
                 grid.append((trial["young_modulus"], float("inf")))
                 continue
@@ -398,6 +421,9 @@ def presearch_young_modulus(sim: Simulation, recs, offsets, p0: dict, *, max_off
             best = (tot, trial["young_modulus"], out)
     if best is None:
         raise SoftjaxError("the nonlinear simulation failed at every value of the E grid (x/÷ 3 of the start)")
+    if sim.corrected:  # the whole recordings at the pick (and the start's correction: cached)
+        trial = dict(p0, young_modulus=best[1])
+        return best[1], sim.nonlinear(trial, jacobian=sim.derivatives == "sensitivities"), grid
     return best[1], best[2], grid
 
 

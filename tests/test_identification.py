@@ -237,7 +237,7 @@ def test_designed_experiment_separates_alpha_and_beta(arm_model):
     """design-experiment on the shipped arm_coarse: the proposed schedule makes alpha and beta separately
     identifiable (|corr| < 0.95) where a plain step schedule of the same length does not, with smaller sigma."""
     d = idn.design_experiment(arm_model, 4.0)
-    assert not d.predicted["not_identifiable"] and abs(d.predicted["correlation"]["alpha,beta"]) < 0.95
+    assert not d.predicted["not_identifiable"] and abs(d.predicted["correlation"]["alpha,beta"]) < 0.9  # the margin
     assert abs(d.baseline["correlation"]["alpha,beta"]) > 0.95
     assert d.predicted["std"]["alpha"] < 0.5 * d.baseline["std"]["alpha"]
     assert d.predicted["std"]["beta"] < 0.5 * d.baseline["std"]["beta"]

@@ -165,7 +165,7 @@ def test_corrected_surrogate_is_first_order_in_the_parameters(cube):
     offs = [0.0]
     recs = check_recordings(cube, [Recording(rec, log)], offs, 0.1)
     sim = Simulation(cube, recs, offs, p0, simulator="corrected", dt=DT, integrator="trapezoidal", n_modes=8,
-                     max_offset=0.1, nonlinear_dt=DT / 4, fd_step=1e-3)
+                     max_offset=0.1, nonlinear_dt=DT / 4, fd_step=1e-3, coarse_start=False)
     sim.correct_at(p0)
     Y_sur, Yd_sur = sim.jitted(p0, sim.basis)[0]
     Y_nl, Yd_nl = sim.nonlinear(p0)[0]
@@ -213,6 +213,7 @@ class _TrustMock:
         self.corrected = True
         self.basis = Corrected(None, [], None, -np.inf * np.ones(1), np.inf * np.ones(1))
         self.corrections, self.nl_loss, self.pred_loss = [], {}, None
+        self.coarse, self.nonlinear_dt, self.surrogate, self.surrogate_policy = False, 0.01, "reduced", "reduced"
         self.space = types.SimpleNamespace(fit=["young_modulus"])
         self.loss_of_jit = lambda Ys, th: self.pred_loss if Ys == "surrogate" else self.nl_loss[round(Ys[1], 9)]
 
@@ -272,28 +273,72 @@ def test_trust_region_steps_accept_reject_and_converge():
     assert run.trust["radius"] == pytest.approx(0.25) and run.rounds[-1]["accepted"]
     assert m.corrections[-1] == (pytest.approx(np.exp(0.125)), True, True)
     np.testing.assert_allclose([m.basis.lo[0], m.basis.hi[0]], [0.125 - 0.25, 0.125 + 0.25])
-    # the next optimum moves by 5e-5 relative with a decrease: converged, defect refreshed without new slopes
-    run.theta = np.array([0.125 + 5e-5])
-    m.pred_loss = 3.0
-    m.nl_loss[round(float(np.exp(0.125 + 5e-5)), 9)] = 3.04
+    # the next proposal moves by 5e-5 relative: converged at the correction point, the proposal not simulated
+    anchor, n_corr = float(run.theta[0]), len(m.corrections)
+    run.theta = np.array([anchor + 5e-5])
     assert _end_of_corrected_round(run, m, m, stop, True)
-    assert run.converged and m.corrections[-1][1:] == (True, False)
-    # a step below round_rtol rejected by the loss's round-off: converged at the correction point itself
-    anchor = float(run.theta[0])
-    run.theta = np.array([anchor + 1e-6])
-    m.nl_loss[round(float(np.exp(anchor + 1e-6)), 9)] = run.trust["loss"] + 1e-12
-    assert _end_of_corrected_round(run, m, m, stop, True)
-    assert run.converged and float(run.theta[0]) == anchor and not run.rounds[-1]["accepted"]
+    assert run.converged and float(run.theta[0]) == anchor and len(m.corrections) == n_corr
+    assert run.trust["steps"][-1]["simulated"] is False
     # with the sample count known: a larger step whose predicted chi^2 decrease is < chi2_tol ends the fit
-    # (loss 3.04 mm^2 over 1000 samples: chi^2 decrease = 1000 * (3.04 - 3.03999) / 3.04 = 3.3e-3 < 0.01)
-    m.n_total = 1000
-    anchor = float(run.theta[0])
+    # (loss 3.05 mm^2 over 1000 samples: chi^2 decrease = 1000 * 1e-5 / 3.05 = 3.3e-3 < 0.01), not simulated
+    m.n_total, run.converged = 1000, False
     run.theta, m.pred_loss = np.array([anchor + 0.01]), run.trust["loss"] - 1e-5
-    m.nl_loss[round(float(np.exp(anchor + 0.01)), 9)] = run.trust["loss"] - 1e-5
     assert _end_of_corrected_round(run, m, m, stop, True)
-    assert run.converged and run.trust["steps"][-1]["predicted_chi2_decrease"] == pytest.approx(1e-2 / 3.04, rel=1e-3)
-    # ... and one worth more (chi^2 decrease 3.3) does not
-    anchor = float(run.theta[0])
+    assert run.converged and float(run.theta[0]) == anchor
+    assert run.trust["steps"][-1]["predicted_chi2_decrease"] == pytest.approx(1e-2 / 3.05, rel=1e-3)
+    # ... and one worth more (chi^2 decrease 3.3) is simulated and taken
     run.theta, m.pred_loss = np.array([anchor + 0.01]), run.trust["loss"] - 1e-2
     m.nl_loss[round(float(np.exp(anchor + 0.01)), 9)] = run.trust["loss"] - 1e-2
     assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert run.trust["steps"][-1]["simulated"] and run.rounds[-1]["accepted"]
+
+
+def test_trust_region_coarse_start_refines():
+    """The coarse start (nonlinear steps at the fit's dt): an accepted step cutting the loss by < 20 % switches to the
+    fine step (one simulation at the accepted point, the surrogate to Gauss-Newton, the fit goes on), and so does a
+    tiny proposal at the coarse step instead of ending the fit; at the fine step a tiny proposal ends it."""
+    from identification.optimize import OptimizerRun, Stopping, _end_of_corrected_round, start_trust_region
+
+    m = _TrustMock()
+    m.coarse, m.surrogate_policy, m.surrogate, m.nonlinear_dt = True, "auto", "reduced", 0.01
+    m.refine = lambda: setattr(m, "coarse", False) or setattr(m, "nonlinear_dt", 0.0025)
+    stop = Stopping(max_iter=100, gtol=1e-6, ftol=1e-7, max_rounds=10, round_rtol=1e-4, trust_radius=0.5)
+    run = OptimizerRun(np.array([0.0]), None)
+    m.pred_loss, m.nl_loss[1.0] = 5.0, 4.0
+    start_trust_region(run, m, m, stop)
+    # a good step (4 -> 1): accepted, still coarse
+    run.theta, m.pred_loss = np.array([0.3]), 1.2
+    E1 = round(float(np.exp(0.3)), 9)
+    m.nl_loss[E1] = 1.0
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert m.coarse and run.trust["loss"] == 1.0
+    # a step cutting the loss by 10 %: accepted, then refined there: the fine simulation's loss is the new reference
+    run.theta, m.pred_loss = np.array([0.35]), 0.88
+    E2 = round(float(np.exp(0.35)), 9)
+    m.nl_loss[E2] = 0.9
+    n_corr = len(m.corrections)
+
+    def fine_loss(*a):  # the refinement's correction: from here on E2's loss is the fine step's
+        m.corrections.append((a[0]["young_modulus"], len(a) > 1, True))
+        m.nl_loss[E2] = 0.95
+
+    m.correct_at = fine_loss
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert not m.coarse and m.surrogate == "linear" and run.trust["nonlinear_dt"] == 0.0025
+    assert len(m.corrections) == n_corr + 1 and run.trust["loss"] == 0.95 and run.rounds[-1]["refined_to_dt"]
+    assert float(run.trust["phi"][0]) == pytest.approx(0.35)
+    # at the fine step a tiny proposal ends the fit at the correction point
+    run.theta = np.array([0.35 + 1e-6])
+    m.correct_at = lambda *a, **k: m.corrections.append((a[0]["young_modulus"], len(a) > 1, True))
+    assert _end_of_corrected_round(run, m, m, stop, True)
+    assert run.converged and float(run.theta[0]) == pytest.approx(0.35) and m.surrogate == "reduced"
+    # a tiny proposal while still coarse refines instead of stopping
+    m2 = _TrustMock()
+    m2.coarse, m2.nonlinear_dt = True, 0.01
+    m2.refine = lambda: setattr(m2, "coarse", False)
+    run2 = OptimizerRun(np.array([0.0]), None)
+    m2.pred_loss, m2.nl_loss[1.0] = 5.0, 4.0
+    start_trust_region(run2, m2, m2, stop)
+    run2.theta = np.array([1e-6])
+    assert not _end_of_corrected_round(run2, m2, m2, stop, True)
+    assert not m2.coarse and not run2.converged and float(run2.theta[0]) == 0.0

@@ -120,7 +120,7 @@ def cmd_design_experiment(args):
     model = FEModel.from_robot(load_robot(args.robot))
     d = design_experiment(model, args.duration, valve_bandwidth_hz=args.valve_bandwidth,
                           amplitude_fraction=args.amplitude_fraction, fit=fit, noise_m=args.noise_mm * 1e-3,
-                          rate=args.rate, progress=not args.json)
+                          rate=args.rate, progress=not args.json, max_correlation=args.max_correlation)
     d.schedule.to_csv(args.out)
     if args.json:
         print_json(d.to_json())

@@ -218,6 +218,9 @@ def _add_identification_commands(sub) -> None:
     s.add_argument("--fit", default="alpha,beta,young_modulus")
     s.add_argument("--noise-mm", type=float, default=0.2, help="marker noise per coordinate, mm")
     s.add_argument("--rate", type=float, default=120.0, help="marker rate, Hz")
+    s.add_argument("--max-correlation", type=float, default=0.9,
+                   help="prefer designs whose predicted |correlation| of every pair stays below this (default 0.9: "
+                        "a margin below the 0.95 of 'not identifiable' for the nonlinear model on large motions)")
     s.add_argument("--json", action="store_true")
     s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_design_experiment)

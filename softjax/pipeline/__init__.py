@@ -4,8 +4,9 @@ Stages (paper sections): statics (§II.A, Fig. 3) -> linearization and modes (eq
 single-cavity steps, velocity) -> POD and the ROM r = 10 (eqs. 13-16, 12), plus the ROM on the 5 lowest modes used
 by the controller -> controller + observer with the full-order certificate (eqs. 17-20) -> closed-loop experiments
 on the full-order nonlinear plant: to rest, to curled, circle (Figs. 7-9, Table I) -> identification demo: a
-synthetic recording of an arm with hidden parameters, fit of beta and E (alpha held), the
-controller re-synthesized from the identified linearization and the closed loop on that arm again.
+large-motion synthetic recording (full-order nonlinear model) of an arm with hidden parameters under the
+schedule design-experiment proposes, the corrected fit of alpha, beta and E, the controller re-synthesized from the
+identified linearization and the closed loop on that arm again.
 
 Every stage caches its result under ``DIR/.cache`` keyed by a content hash of its inputs (robot TOML, mesh, the
 stage's settings, the upstream stages' keys and the softjax source): a second run skips finished stages; a run that

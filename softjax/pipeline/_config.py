@@ -9,7 +9,8 @@ from pathlib import Path
 from ..errors import SoftjaxError
 
 __all__ = ["PAPER_TABLE1", "PAPER_CIRCLE_MAX_ERROR_M", "HIDDEN_FACTORS", "FITTED", "ID_PRESSURE_FRACTION",
-           "ID_FRAME_OFFSET", "ID_CLOCK_OFFSET_S", "shipped_robot_path", "experiment_settings", "hidden_parameters"]
+           "ID_VALVE_BANDWIDTH_HZ", "ID_TRUTH_DT", "ID_FRAME_OFFSET", "ID_CLOCK_OFFSET_S", "shipped_robot_path",
+           "experiment_settings", "hidden_parameters"]
 
 PAPER_TABLE1 = {"to_rest": {"itae_open": 691.52, "itae_closed": 224.56, "itae_pct": 67.53, "ts_open": 6.53,
                             "ts_closed": 2.7, "ts_pct": 58.65},
@@ -17,13 +18,16 @@ PAPER_TABLE1 = {"to_rest": {"itae_open": 691.52, "itae_closed": 224.56, "itae_pc
                               "ts_closed": 1.6, "ts_pct": 54.55}}
 PAPER_CIRCLE_MAX_ERROR_M = 0.01175
 # the "real arm" of the identification demo (hidden from the fit), relative to the nominal TOML: 20 % stiffer,
-# 25 % less stiffness damping; alpha stays at the nominal value (one multi-step recording does not separate alpha
-# from beta)
-HIDDEN_FACTORS = {"alpha": 1.0, "beta": 0.75, "young_modulus": 1.2}
-FITTED = ("beta", "young_modulus")
-# identification demo: pressure steps at this fraction of max_pressure (moderate motion, where the linearization
-# about rest that the default fit uses is accurate; large-motion fits are future work)
-ID_PRESSURE_FRACTION = 0.1
+# 50 % more mass damping, 25 % less stiffness damping (the designed schedule separates alpha from beta)
+HIDDEN_FACTORS = {"alpha": 1.5, "beta": 0.75, "young_modulus": 1.2}
+FITTED = ("alpha", "beta", "young_modulus")
+# identification demo: the schedule `softjax design-experiment` proposes (resonant multisines) at this fraction of
+# max_pressure, within a valve bandwidth (Hz): large motions, where the linearization about rest is biased and the
+# corrected (nonlinear) fit is used
+ID_PRESSURE_FRACTION = 0.8
+ID_VALVE_BANDWIDTH_HZ = 15.0
+# the demo recording's truth: the full-order nonlinear model at this step (s), finer than the fit's (dt / 4)
+ID_TRUTH_DT = 1e-3
 # the demo session's unknown mocap frame (rotation vector in deg, translation in mm, as `softjax record
 # --frame-offset`) and the pressure log's clock offset (s): the README's CLI demo values
 ID_FRAME_OFFSET = (2.0, -1.0, 3.0, 5.0, -3.0, 10.0)
@@ -47,9 +51,9 @@ def experiment_settings(mesh):
     """Experiment settings (the same for both meshes; part of every stage's cache key)."""
     return dict(pose_duration=8.0, circle_period=4.0, circle_periods=1, circle_radius=0.035,
                 circle_center_offset=0.045, curl_fraction=1.0, snapshot_dt=0.01, snapshot_stride=2,
-                snapshot_fraction=0.75, snapshot_duration=0.5, workspace_fractions=(0.5, 1.0), id_duration=3.0,
+                snapshot_fraction=0.75, snapshot_duration=0.5, workspace_fractions=(0.5, 1.0), id_duration=2.0,
                 id_dt=0.01,
-                id_max_iter=60, vtu_stride=25)
+                id_max_iter=200, vtu_stride=25)
 
 
 def hidden_parameters(robot) -> dict:

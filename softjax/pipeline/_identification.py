@@ -1,46 +1,55 @@
-"""The identification demo stage of reproduce: a synthetic recording of an arm with hidden parameters, fit of beta
-and E (alpha held) with the mocap frame and the clock offset, the controller re-synthesized from the identified
-linearization, and the closed loop to rest on the hidden arm with the nominal and the identified controller."""
+"""The identification demo stage of reproduce: a large-motion recording of an arm with hidden parameters under the
+schedule ``design-experiment`` proposes, the corrected (nonlinear) fit of alpha, beta and E with the mocap frame and
+the clock offset, the controller re-synthesized from the identified linearization, and the closed loop to rest on
+the hidden arm with the nominal and the identified controller."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
-from ._config import FITTED, ID_CLOCK_OFFSET_S, ID_FRAME_OFFSET, ID_PRESSURE_FRACTION
+from ._config import (FITTED, ID_CLOCK_OFFSET_S, ID_FRAME_OFFSET, ID_PRESSURE_FRACTION, ID_TRUTH_DT,
+                      ID_VALVE_BANDWIDTH_HZ)
 from ._run import ReproduceRun
 from .. import control as C
 from .. import experiments as X
 from ..equilibrium import solve_equilibrium
 from ..linearize import linearize
 from ..rom import reduce_linearization
-from ..schedule import PressureSchedule
 
 __all__ = ["run_identification"]
 
 
-def _demo_schedule(run: ReproduceRun):
-    """Pressure steps of three cavities (one per segment) at ID_PRESSURE_FRACTION of the smallest max_pressure."""
+def _design(run: ReproduceRun):
+    """The schedule ``softjax design-experiment`` proposes for the nominal arm (the user's prior), and its time."""
+    from identification.design import design_experiment
 
-    names = run.model.cavity_names
-    tt = np.array([0.0, 0.3, 1.2, 2.1])
-    pz = ID_PRESSURE_FRACTION * float(run.zmax.min())
-    return PressureSchedule.from_dict(tt, {names[0]: [pz, 0, 0, 2 * pz / 3], names[5]: [0, 0, 5 * pz / 6, 0],
-                                           names[10]: [0, pz, 0, 0]}, names)
+    t = time.perf_counter()
+    des = design_experiment(run.model, run.settings["id_duration"], amplitude_fraction=ID_PRESSURE_FRACTION,
+                            valve_bandwidth_hz=ID_VALVE_BANDWIDTH_HZ)
+    return des, time.perf_counter() - t
 
 
-def _fit(run: ReproduceRun):
-    """The synthetic session and the fit (writes ``identification_fit.png``)."""
+def _fit(run: ReproduceRun, schedule):
+    """The synthetic session (the hidden arm simulated by the full-order nonlinear model) and the corrected fit
+    (writes ``identification_fit.png``). Returns (fit, the recording's largest marker excursion in m, seconds)."""
     import identification as idn
 
     S, model = run.settings, run.model
-    rec, log = idn.synthesize_recording(model, _demo_schedule(run), S["id_duration"], parameters=run.hidden,
-                                        dt=2e-3, frame_offset=ID_FRAME_OFFSET, time_offset=ID_CLOCK_OFFSET_S)
+    t = time.perf_counter()
+    rec, log = idn.synthesize_recording(model, schedule, S["id_duration"], parameters=run.hidden, dt=ID_TRUTH_DT,
+                                        simulator="nonlinear", frame_offset=ID_FRAME_OFFSET,
+                                        time_offset=ID_CLOCK_OFFSET_S)
+    rec_s = time.perf_counter() - t
+    P = rec.positions
+    excursion = float(np.nanmax(np.linalg.norm(P - P[:1], axis=2)))
     # as a user's session: the mocap frame and the pressure log's clock offset are unknown and fitted too
-    fit = idn.fit_parameters(model, [idn.Recording(rec, log, "multi-step")], fit=list(FITTED), dt=S["id_dt"],
-                             frame="auto", time_offset="auto", max_iter=S["id_max_iter"], progress=True,
-                             checkpoint=run.out / ".cache" / "identification_checkpoint.pkl")
+    fit = idn.fit_parameters(model, [idn.Recording(rec, log, "designed")], fit=list(FITTED), dt=S["id_dt"],
+                             simulator="corrected", frame="auto", time_offset="auto", max_iter=S["id_max_iter"],
+                             progress=True, checkpoint=run.out / ".cache" / "identification_checkpoint.pkl")
     idn.plot_fit(fit, run.out / "identification_fit.png")
-    return fit
+    return fit, excursion, rec_s
 
 
 def _linearization_of(run: ReproduceRun, material, alpha, beta):
@@ -59,7 +68,8 @@ def run_identification(run: ReproduceRun, rom, ctrl, z_curled) -> dict:
     S, robot, hidden = run.settings, run.robot, run.hidden
 
     def identification():
-        fit = _fit(run)
+        des, design_s = _design(run)
+        fit, excursion, rec_s = _fit(run, des.schedule)
         v = fit.values
         lin_id = _linearization_of(run, robot.replace(young_modulus=v.get("young_modulus", robot.young_modulus)
                                                       ).material, v.get("alpha"), v.get("beta"))
@@ -77,6 +87,10 @@ def run_identification(run: ReproduceRun, rom, ctrl, z_curled) -> dict:
         X.plot_experiment(runs["identified_controller"], run.out / "identified_to_rest.png",
                           title="to rest on the 'real' arm (hidden parameters), controller from the identified model")
         return {"fit": fit.to_json(), "hidden": hidden, "frame_offset": list(ID_FRAME_OFFSET),
+                "design": dict(des.to_json(), seconds=design_s, amplitude_fraction=ID_PRESSURE_FRACTION,
+                               valve_bandwidth_hz=ID_VALVE_BANDWIDTH_HZ),
+                "recording": {"max_marker_excursion_m": excursion, "seconds": rec_s, "truth_dt_s": ID_TRUTH_DT,
+                              "simulator": "nonlinear", "duration_s": S["id_duration"]},
                 "clock_offset_s": ID_CLOCK_OFFSET_S,
                 "nominal": {"alpha": robot.rayleigh_alpha, "beta": robot.rayleigh_beta,
                             "young_modulus": robot.young_modulus},
@@ -84,6 +98,7 @@ def run_identification(run: ReproduceRun, rom, ctrl, z_curled) -> dict:
                 "controller_identified": {k: v for k, v in ctrl_id.info.items() if isinstance(v, (int, float))}}
 
     settings = {"hidden": hidden, "fitted": FITTED, "fraction": ID_PRESSURE_FRACTION, "frame": ID_FRAME_OFFSET,
-                "clock": ID_CLOCK_OFFSET_S, **{k: S[k] for k in ("id_duration", "id_dt", "id_max_iter")}}
+                "clock": ID_CLOCK_OFFSET_S, "valve": ID_VALVE_BANDWIDTH_HZ, "truth_dt": ID_TRUTH_DT,
+                "simulator": "corrected", **{k: S[k] for k in ("id_duration", "id_dt", "id_max_iter")}}
     return run.cache.run("identification", settings, identification,
                          deps=("reduction", "synthesis", "experiment_to-rest"))

@@ -21,6 +21,21 @@ def _within(ours, paper):
     return ours is not None and abs(ours - paper) <= 0.15 * paper
 
 
+def _design_clause(idr) -> str:
+    """The demo design's name, amplitude and its predicted sigma / alpha-beta correlation vs plain steps."""
+    d = idr.get("design")
+    if not d:
+        return ""
+    pr, st = d["predicted"], d["step_baseline"]
+
+    def cr(p):
+        return p.get("correlation", {}).get("alpha,beta", float("nan"))
+
+    return (f" ({d['design']} at {100 * d['amplitude_fraction']:.0f} % of max_pressure, valve bandwidth "
+            f"{d['valve_bandwidth_hz']:g} Hz; predicted by the linearized model: corr(alpha, beta) {cr(pr):+.3f} vs "
+            f"{cr(st):+.3f} for plain steps of the same length)")
+
+
 def _identification_sentence(idr) -> str:
     """One sentence on the fit: each fitted parameter's error against its standard error, convergence."""
     fit = idr["fit"]
@@ -39,8 +54,8 @@ def _identification_sentence(idr) -> str:
     far = [k for k in ("alpha", "beta", "young_modulus") if k in fit and fit["std"].get(k)
            and np.isfinite(fit["std"][k]) and abs(fit[k] - idr["hidden"][k]) > 3 * fit["std"][k]]
     if far:
-        text += (f" {', '.join(far)} lies more than 3 std from the truth: a model error (the linearization about "
-                 "rest) rather than noise.")
+        text += (f" {', '.join(far)} lies more than 3 std from the truth: a model or discretization error rather "
+                 "than noise.")
     return text
 
 
@@ -226,12 +241,15 @@ def _identification(m) -> list:
     fit = idr["fit"]
     return [
         "## Identification demo", "",
-        "A synthetic 120 Hz recording (0.2 mm noise, gaps) of an arm whose parameters are hidden from the fit "
-        "(pressure steps at a moderate fraction of max_pressure, where the linearization about rest that the fit "
-        "uses is accurate), in a mocap frame rotated and shifted against the model's and with the pressure log's "
-        "clock offset, as a real session: the fit (L-BFGS through the differentiable reduced model, from the "
-        "nominal TOML values) estimates beta and E together with the frame and the clock offset; alpha is held (a "
-        "single multi-step recording does not separate alpha from beta).",
+        "A synthetic 120 Hz recording (0.2 mm noise, gaps) of an arm whose parameters are hidden from the fit, made "
+        "by the full-order nonlinear model under the pressure schedule `softjax design-experiment` proposes for the "
+        "nominal arm" + _design_clause(idr) + ", in a mocap frame rotated and shifted against the model's and with "
+        "the pressure log's clock offset, as a real session. The motion is large (markers move by up to "
+        + (f"{idr['recording']['max_marker_excursion_m'] * 1e3:.0f} mm" if "recording" in idr else "tens of mm")
+        + "), where the linearization about rest is biased: the corrected fit (`--model corrected`: trust-region "
+        "rounds on the nonlinear model with its tangent-linear sensitivities, from the nominal TOML values) "
+        "estimates alpha, beta and E together with the frame and the clock offset; its std is the nonlinear "
+        "model's Fisher sigma.",
         "", "| | nominal (start) | hidden truth | identified ± std | error / std |", "|---|---|---|---|---|",
         *[f"| {k} | {idr['nominal'][k]:.4g} | {idr['hidden'][k]:.4g} | "
           + (f"{fit[k]:.4g} ± {fit['std'][k]:.2g} | {(fit[k] - idr['hidden'][k]) / fit['std'][k]:+.1f}"
