@@ -319,21 +319,22 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
 
         tg = np.arange(0.0, duration + 0.5 * h, min(0.05, period / 40))
         P = ref_fn(tg)
-        Z = np.empty((len(tg), m))
-        zprev = None
-        p_lin0 = np.asarray(lin.markers_q0).reshape(-1, 3)[tip_i]
-        for j, p in enumerate(P):
-            # feedforward relative to the linear model's own rest tip (its q0 is the nonlinear rest equilibrium)
-            Z[j], _, _ = inverse_statics(lin, p - rest_tip + p_lin0, z_max=ctrl.z_max, z_init=zprev, axes=(0, 1))
-            zprev = Z[j]
+        if hasattr(ctrl, "quasi_static"):  # scheduled: the blend of the points' local inverse statics
+            Z, Y = ctrl.quasi_static(P)
+        else:
+            Z = np.empty((len(tg), m))
+            zprev = None
+            p_lin0 = np.asarray(lin.markers_q0).reshape(-1, 3)[tip_i]
+            for j, p in enumerate(P):
+                # feedforward relative to the linear model's own rest tip (its q0 is the nonlinear rest equilibrium)
+                Z[j], _, _ = inverse_statics(lin, p - rest_tip + p_lin0, z_max=ctrl.z_max, z_init=zprev, axes=(0, 1))
+                zprev = Z[j]
+            G = static_gain(lin)
+            Y = np.asarray(lin.markers_q0)[None, :] + (Z - z0[None, :]) @ G.T  # quasi-static markers (linear model)
         sched = PressureSchedule.from_dict(tg, {n: Z[:, i] for i, n in enumerate(names)}, names,
                                            interpolation="linear")
         U = Z - z0[None, :]
-        G = static_gain(lin)
-        Y = np.asarray(lin.markers_q0)[None, :] + U @ G.T  # quasi-static marker positions (linear model)
-        Xs = np.array([ctrl.steady_state(u, y) for u, y in zip(U, Y)])
-        k = rom.k
-        Xs[:, :k] = np.gradient(Xs[:, k:2 * k], tg, axis=0)  # x_r = (v_r, d_r): velocity of the reference
+        Xs = ctrl.reference_trajectory(tg, U, Y)  # observer fixed points, x_r's velocity from d/dt of its d_r
 
         def reference(t):
             j = int(np.clip(np.searchsorted(tg, t, side="right") - 1, 0, len(tg) - 2))

@@ -63,10 +63,12 @@ def cmd_synthesize(args):
         raise SoftjaxError(f"{args.rom}: ROM actuators {rom.actuator_names} differ from the robot's")
     # the ROM file gives the basis T; the reduced model (eq. 12) is rebuilt on ROBOT.toml's own linearization, so
     # an identified robot (softjax identify --out) gets a controller for its identified model
+    options = dict(rate_fraction=args.rate_fraction, position_scale=args.position_scale,
+                   input_weight=args.input_weight, noise=args.noise)
+    if args.schedule_points is not None or args.schedule_pressures is not None:
+        return _synthesize_scheduled(args, robot, model, lin, rom, options, t0)
     rom = reduce_linearization(lin, rom.basis, rom.r)
-    ctrl = synthesize(lin, rom, dt=args.dt, rate_fraction=args.rate_fraction, z_max=robot.max_pressures,
-                      position_scale=args.position_scale, input_weight=args.input_weight, noise=args.noise,
-                      verbose=not args.json)
+    ctrl = synthesize(lin, rom, dt=args.dt, z_max=robot.max_pressures, verbose=not args.json, **options)
     ctrl.save(args.out)
     info = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in ctrl.info.items()}
     info.update(out=str(args.out), r=ctrl.r, m=int(ctrl.L.shape[0]), seconds=time.perf_counter() - t0)
@@ -76,6 +78,50 @@ def cmd_synthesize(args):
         print(f"wrote {args.out}: L {ctrl.L.shape[0]} x {ctrl.r}, certified full-order decay rate "
               f"{info['certified_rate']:.4f} 1/s (open-loop bound {info['open_loop_rate']:.4f}), observer pole "
               f"radius {info['observer_rho']:.3f}; synthesis {info['seconds_total']:.1f} s")
+    return 0
+
+
+def _schedule_pressures_csv(path, names):
+    import csv
+
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except OSError as e:
+        raise SoftjaxError(f"{path}: cannot read the scheduling points ({e.strerror})") from None
+    if len(rows) < 2:
+        raise SoftjaxError(f"{path}: no scheduling points (a header of actuator names, then one row per point)")
+    head = [h.strip() for h in rows[0]]
+    missing = [n for n in names if n not in head]
+    if missing:
+        raise SoftjaxError(f"{path}: columns missing for actuators {', '.join(missing)}")
+    try:
+        return np.array([[float(r[head.index(n)]) for n in names] for r in rows[1:] if r])
+    except (ValueError, IndexError):
+        raise SoftjaxError(f"{path}: a scheduling point is not a row of numbers (Pa)") from None
+
+
+def _synthesize_scheduled(args, robot, model, lin, rom, options, t0):
+    """``synthesize --schedule-points N`` / ``--schedule-pressures CSV``: the scheduled family on the ROM's basis."""
+    from ..control.scheduled import scheduling_pressures, synthesize_scheduled
+
+    if args.schedule_pressures is not None:
+        Zs = _schedule_pressures_csv(args.schedule_pressures, list(lin.actuator_names))
+    else:
+        Zs = scheduling_pressures(lin, args.schedule_points, z_max=robot.max_pressures,
+                                  curl_fraction=args.curl_fraction, radius=args.radius,
+                                  center_offset=args.center_offset)
+    sc, _ = synthesize_scheduled(model, Zs, dt=args.dt, z_max=robot.max_pressures, basis=rom.basis, r=rom.r,
+                                 verbose=not args.json, **options)
+    sc.save(args.out)
+    info = {"out": str(args.out), "schedule_points": sc.n_points, "points": sc.point_info,
+            "m": int(sc.L.shape[0]), "seconds": time.perf_counter() - t0}
+    if args.json:
+        print_json(info)
+    else:
+        print(f"wrote {args.out}: {sc.n_points} scheduling points, each certified (full-order rightmost eigenvalues "
+              + ", ".join(f"{p['full_order_rightmost']:.3f}" for p in sc.point_info) + f" 1/s); "
+              f"synthesis {info['seconds']:.1f} s")
     return 0
 
 

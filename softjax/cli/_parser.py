@@ -119,6 +119,16 @@ def _add_reduction_and_control_commands(sub) -> None:
     s.add_argument("--position-scale", type=float, default=None,
                    help="LQR marker position scale in m (default: a quarter of one cavity's static tip reach)")
     s.add_argument("--noise", type=float, default=1e-4, help="marker noise level for the observer, m")
+    s.add_argument("--schedule-points", type=int, default=None, metavar="N",
+                   help="gain-scheduled controller of N points (rest, the way to the curled pose, the circle task's "
+                   "path), each certified; blended on the measured tip position (docs/formats.md)")
+    s.add_argument("--schedule-pressures", default=None, metavar="CSV",
+                   help="scheduling points as a CSV of pressures, header = actuator names, one row per point (Pa)")
+    s.add_argument("--curl-fraction", type=float, default=1.0,
+                   help="with --schedule-points: the curled pose at this fraction of max_pressure")
+    s.add_argument("--radius", type=float, default=None, help="with --schedule-points: the circle's radius, m")
+    s.add_argument("--center-offset", type=float, default=None,
+                   help="with --schedule-points: the circle centre's distance from the rest tip, m")
     s.add_argument("--json", action="store_true")
     s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_synthesize)

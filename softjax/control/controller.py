@@ -62,20 +62,27 @@ class Controller:
         self._z = None
         self.log_t, self.log_z, self.log_xi = [], [], []
 
+    def law(self, xi, u_ref, xi_ref) -> np.ndarray:
+        """The control law of eq. 18 before saturation: u = u_ref - L (x_hat - x_ref) [- B_v^+ (w_hat - w_ref)]."""
+        r = self.r
+        u = u_ref - self.L @ (xi[:r] - xi_ref[:r])
+        if self.disturbance_compensation:
+            u = u - self.Bv_pinv @ (xi[r:] - xi_ref[r:])
+        return u
+
+    def observe(self, xi, z, y) -> np.ndarray:
+        """The observer update of eq. 17 for applied pressures z (Pa) and measured marker positions y (m)."""
+        yt = np.asarray(y, dtype=np.float64).reshape(-1) - self.y0
+        return self.Aa @ xi + self.Ba @ (z - self.z0) + self.F @ (yt - self.Ca @ xi)
+
     def control(self, t, y):
         """One sample: returns the pressures z (Pa) and updates the observer."""
-        r = self.r
         if self.reference is not None:
             u_ref, xi_ref = self.reference(t)
         else:
             u_ref, xi_ref = np.zeros(len(self.z0)), np.zeros(self.Aa.shape[0])
-        u = u_ref - self.L @ (self.xi[:r] - xi_ref[:r])
-        if self.disturbance_compensation:
-            u = u - self.Bv_pinv @ (self.xi[r:] - xi_ref[r:])
-        z = np.clip(self.z0 + u, 0.0, self.z_max)
-        ua = z - self.z0
-        yt = np.asarray(y, dtype=np.float64).reshape(-1) - self.y0
-        self.xi = self.Aa @ self.xi + self.Ba @ ua + self.F @ (yt - self.Ca @ self.xi)
+        z = np.clip(self.z0 + self.law(self.xi, u_ref, xi_ref), 0.0, self.z_max)
+        self.xi = self.observe(self.xi, z, y)
         self.log_t.append(float(t))
         self.log_z.append(z)
         self.log_xi.append(self.xi.copy())
@@ -100,9 +107,17 @@ class Controller:
         yt = np.asarray(y, dtype=np.float64).reshape(-1) - self.y0
         return np.linalg.solve(np.eye(na) - self.Aa + self.F @ self.Ca, self.Ba @ np.asarray(u) + self.F @ yt)
 
-    def save(self, path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+    def reference_trajectory(self, times, U, Y) -> np.ndarray:
+        """Reference states along a slowly varying (quasi-static) trajectory: the observer's fixed point at each
+        sample's (u = z - z0, markers y) with the ROM velocity part replaced by the time derivative of its
+        displacement part. ``U`` (T, m) Pa, ``Y`` (T, p) m; returns (T, n_a)."""
+        Xs = np.array([self.steady_state(u, y) for u, y in zip(U, Y)])
+        k = self.rom.k
+        Xs[:, :k] = np.gradient(Xs[:, k:2 * k], np.asarray(times, dtype=np.float64), axis=0)
+        return Xs
+
+    def arrays(self) -> dict:
+        """The controller file's arrays (:meth:`save`)."""
         arrays = dict(L=self.L, F=self.F, Aa=self.Aa, Ba=self.Ba, Ca=self.Ca, y0=self.y0, z0=self.z0,
                       z_max=self.z_max, h=self.h, Bv_pinv=self.Bv_pinv,
                       disturbance_compensation=self.disturbance_compensation)
@@ -114,17 +129,16 @@ class Controller:
         if self.rom is not None:
             for k, v in self.rom.arrays().items():
                 arrays[f"rom_{k}"] = v
-        np.savez(path, **arrays)
+        return arrays
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, **self.arrays())
         return path
 
 
-def load_controller(path) -> Controller:
-    """Read a controller written by :meth:`Controller.save` (``softjax synthesize``)."""
-    path = Path(path)
-    if not path.exists():
-        raise ControlError(f"{path}: controller file not found")
-    with np.load(path, allow_pickle=False) as f:
-        raw = {k: f[k] for k in f.files}
+def _controller_from(raw: dict, path) -> Controller:
     missing = [k for k in ("L", "F", "Aa", "Ba", "Ca", "y0", "z0", "z_max", "h") if k not in raw]
     if missing:
         raise ControlError(f"{path}: not a softjax controller file (missing {', '.join(missing)})")
@@ -141,3 +155,27 @@ def load_controller(path) -> Controller:
                       z0=raw["z0"], z_max=raw["z_max"], h=float(raw["h"]), Bv_pinv=raw["Bv_pinv"], rom=rom,
                       info=info, disturbance_compensation=bool(raw.get("disturbance_compensation", False)),
                       P_d=raw.get("P_d"))
+
+
+def load_controller(path):
+    """Read a controller written by :meth:`Controller.save` (``softjax synthesize``): a :class:`Controller`, or a
+    :class:`~softjax.control.scheduled.ScheduledController` for a file written with ``--schedule-points``."""
+    path = Path(path)
+    if not path.exists():
+        raise ControlError(f"{path}: controller file not found")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            raw = {k: f[k] for k in f.files}
+    except (OSError, ValueError) as e:
+        raise ControlError(f"{path}: not a controller file ({e})") from None
+    if "scheduled_points" in raw:
+        from .scheduled import ScheduledController
+
+        n = int(raw["scheduled_points"])
+        pts = [_controller_from({k[len(f"p{i}_"):]: v for k, v in raw.items() if k.startswith(f"p{i}_")},
+                                f"{path} (point {i})") for i in range(n)]
+        info = {k[5:]: v.item() for k, v in raw.items() if k.startswith("info_")}
+        return ScheduledController(points=pts, tips=raw["tips"], tip_row=int(raw["tip_row"]),
+                                   power=float(raw["power"]), axes=tuple(int(a) for a in raw["axes"]),
+                                   gains=raw.get("gains"), info=info)
+    return _controller_from(raw, path)

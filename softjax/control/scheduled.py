@@ -1,0 +1,313 @@
+"""Gain-scheduled (LPV) control across the workspace — the paper's future work (§V: "a Linear Parameter Varying
+model"): frozen-point controllers at several equilibria, blended on the measured tip position.
+
+At each scheduling point i (an equilibrium q0(z_i) under pressures z_i): the linearization (eq. 9), a reduced model
+(its own lowest modes, or a common basis), the certified gain L_i and the observer F_i of eqs. 17-20
+(:func:`~softjax.control.design.synthesize`), and the full-order static gain G_i = C K_i^-1 H_i^T.
+
+Runtime (:class:`ScheduledController`): every point's observer runs at every sample on the same measurements y and
+the same applied pressures z, so each point's ROM state is estimated in its own basis — no state transfer between
+bases is needed. The applied pressures are the blend
+
+    z = clip(sum_i w_i(s) z_i, 0, z_max),   z_i = z0_i + u_ref_i - L_i (x_hat_i - x_ref_i)   (eq. 18 at point i)
+
+with Shepard (inverse-distance, power p) weights w_i(s) of the scheduling variable s = the measured tip's horizontal
+position (x, y). The weights are continuous in s (w_i = 1 at point i) and every z_i is continuous in time, so the
+command does not jump when the nearest point changes (bumpless by construction; tested). A target equilibrium
+(z*, y*) is an exact equilibrium of the scheduled loop whatever the weights: each point's reference is its own
+observer's fixed point at (z*, y*), where z_i = z*. The quasi-static feedforward of a trajectory is the same blend of
+the points' bounded inverse statics on their own static gains (:meth:`ScheduledController.quasi_static`).
+
+What is certified: each *frozen* loop (point i's controller on point i's full-order linearization) has the extended
+energy certificate of eqs. 19-20 and is checked by its full-order rightmost eigenvalue. The scheduled loop on the
+nonlinear plant has no common certificate: it is checked by simulation (the reproduce experiments).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+from jaxtyping import Float
+
+from .controller import Controller
+from .errors import ControlError
+
+__all__ = ["ScheduledController", "synthesize_scheduled", "scheduling_pressures"]
+
+
+@dataclasses.dataclass(eq=False)
+class ScheduledController:
+    """Blend of frozen-point controllers (module docstring). ``points[0]`` defines the input convention of
+    :meth:`steady_state` and ``reference`` (u = z - z0 with z0 = points[0].z0, as a single :class:`Controller`)."""
+
+    points: list
+    tips: Float[np.ndarray, "N 3"]  # tip position at each point's equilibrium (m, model frame)
+    tip_row: int  # the tip marker's index among the markers
+    power: float = 2.0
+    axes: tuple = (0, 1)
+    gains: np.ndarray | None = None  # (N, p, m) full-order static gains (m/Pa), for the quasi-static feedforward
+    info: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        if not self.points:
+            raise ControlError("a scheduled controller needs at least one point")
+        p0 = self.points[0]
+        for i, p in enumerate(self.points):
+            if p.L.shape[0] != p0.L.shape[0] or p.h != p0.h or p.Ca.shape[0] != p0.Ca.shape[0]:
+                raise ControlError(f"scheduling point {i}: inputs, outputs or control period differ from point 0")
+        self.tips = np.asarray(self.tips, dtype=np.float64).reshape(len(self.points), 3)
+        if not self.power > 0:
+            raise ControlError(f"scheduling weight power must be > 0, got {self.power}")
+        sizes = [p.Aa.shape[0] for p in self.points]
+        self._slices = [slice(a, b) for a, b in zip(np.cumsum([0] + sizes[:-1]), np.cumsum(sizes))]
+        self.reset()
+
+    # the single-point controller's interface (run_experiment, Simulator.run(feedback=...))
+    @property
+    def h(self) -> float:
+        return self.points[0].h
+
+    @property
+    def z_max(self) -> np.ndarray:
+        return self.points[0].z_max
+
+    @property
+    def z0(self) -> np.ndarray:
+        return self.points[0].z0
+
+    @property
+    def rom(self):
+        return self.points[0].rom
+
+    @property
+    def n_points(self) -> int:
+        return len(self.points)
+
+    @property
+    def L(self) -> np.ndarray:
+        return self.points[0].L
+
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        d.update(reference=None, _z=None, _next=0.0, log_t=[], log_z=[], log_xi=[], log_w=[])
+        return d
+
+    def weights(self, s) -> np.ndarray:
+        """Shepard weights w_i(s) (sum 1) of the scheduling variable s (tip position, m; only ``axes`` used)."""
+        s = np.asarray(s, dtype=np.float64).reshape(-1)[:3]
+        d = np.linalg.norm(self.tips[:, list(self.axes)] - s[list(self.axes)][None, :], axis=1)
+        if self.n_points == 1:
+            return np.ones(1)
+        j = int(np.argmin(d))
+        if d[j] <= 1e-12 * max(1.0, float(d.max())):
+            w = np.zeros(self.n_points)
+            w[j] = 1.0
+            return w
+        w = d ** -self.power
+        return w / w.sum()
+
+    def reset(self, xi0=None, reference=None):
+        n = self._slices[-1].stop
+        self.xi = np.zeros(n) if xi0 is None else np.array(xi0, dtype=np.float64).reshape(n)
+        self.reference = reference
+        self._next = 0.0
+        self._z = None
+        self.log_t, self.log_z, self.log_xi, self.log_w = [], [], [], []
+
+    def control(self, t, y):
+        """One sample: the blended, saturated pressures z (Pa); every point's observer updated with them."""
+        y = np.asarray(y, dtype=np.float64)
+        if self.reference is not None:
+            u_ref, xi_ref = self.reference(t)
+        else:
+            u_ref, xi_ref = np.zeros(len(self.z0)), self.steady_state(np.zeros(len(self.z0)), None)
+        w = self.weights(y.reshape(-1, 3)[self.tip_row])
+        z = np.zeros(len(self.z0))
+        for wi, p, sl in zip(w, self.points, self._slices):
+            z += wi * (p.z0 + p.law(self.xi[sl], u_ref + self.z0 - p.z0, xi_ref[sl]))
+        z = np.clip(z, 0.0, self.z_max)
+        self.xi = np.concatenate([p.observe(self.xi[sl], z, y) for p, sl in zip(self.points, self._slices)])
+        self.log_t.append(float(t))
+        self.log_z.append(z)
+        self.log_xi.append(self.xi.copy())
+        self.log_w.append(w)
+        return z
+
+    def feedback(self):
+        """Callable for ``Simulator.run(feedback=...)``: samples every h, holds z in between."""
+
+        def fb(t, y):
+            if self._z is None or t >= self._next - 1e-9 * self.h:
+                self._z = self.control(t, y)
+                self._next = t + self.h
+            return self._z
+
+        return fb
+
+    def steady_state(self, u, y) -> np.ndarray:
+        """Every point's observer fixed point for constant pressures z = z0 + u and markers y (None: each point's
+        own y0 + its ROM's static response), stacked."""
+        z = self.z0 + np.asarray(u, dtype=np.float64)
+        out = []
+        for p in self.points:
+            if y is None:
+                out.append(np.zeros(p.Aa.shape[0]))
+            else:
+                out.append(p.steady_state(z - p.z0, y))
+        return np.concatenate(out)
+
+    def reference_trajectory(self, times, U, Y) -> np.ndarray:
+        """:meth:`Controller.reference_trajectory` of every point (inputs relative to points[0].z0), stacked."""
+        U = np.asarray(U, dtype=np.float64)
+        return np.hstack([p.reference_trajectory(times, U + (self.z0 - p.z0)[None, :], Y) for p in self.points])
+
+    def quasi_static(self, targets, *, z_init=None, reg: float = 1e-4, axes=(0, 1)):
+        """Feedforward of tip targets (T, 3) m: at each, the blend (weights of the target) of every point's bounded
+        inverse statics on its own static gain (min |G_i,tip (z - z_i) + tip_i - target|^2 + reg |z / z_max|^2 on
+        ``axes``, 0 <= z <= z_max), and the markers it predicts. Returns (Z (T, m) Pa, Y (T, p) m)."""
+        from scipy.optimize import lsq_linear
+
+        if self.gains is None:
+            raise ControlError("this scheduled controller has no static gains (quasi-static feedforward)")
+        targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
+        m, zm, ax = len(self.z0), self.z_max, list(axes)
+        Z = np.empty((len(targets), m))
+        Y = np.empty((len(targets), self.gains.shape[1]))
+        prev = [None] * self.n_points
+        for j, tgt in enumerate(targets):
+            w = self.weights(tgt)
+            zj, yj = np.zeros(m), np.zeros(self.gains.shape[1])
+            for i, (wi, p) in enumerate(zip(w, self.points)):
+                G = self.gains[i]
+                J = G[3 * self.tip_row:3 * self.tip_row + 3]
+                sc = float(np.max(np.abs(J * zm[None, :]))) or 1.0
+                A = np.vstack([J[ax] * zm[None, :] / sc, np.sqrt(reg) * np.eye(m)])
+                b = np.concatenate([(tgt - self.tips[i])[ax] / sc + J[ax] @ p.z0 / sc, np.zeros(m)])
+                if wi < 1e-6 and prev[i] is not None:
+                    zi = prev[i]  # negligible weight: skip the solve (the blend does not see it)
+                else:
+                    zi = lsq_linear(A, b, bounds=(0.0, 1.0)).x * zm
+                prev[i] = zi
+                zj += wi * zi
+                yj += wi * (p.y0 + G @ (zi - p.z0))
+            Z[j], Y[j] = np.clip(zj, 0.0, zm), yj
+        return Z, Y
+
+    def arrays(self) -> dict:
+        a = {"scheduled_points": self.n_points, "tips": self.tips, "tip_row": self.tip_row, "power": self.power,
+             "axes": np.asarray(self.axes)}
+        if self.gains is not None:
+            a["gains"] = self.gains
+        for i, p in enumerate(self.points):
+            a.update({f"p{i}_{k}": v for k, v in p.arrays().items()})
+        for k, v in self.info.items():
+            if isinstance(v, (int, float, np.floating, np.integer, bool)):
+                a[f"info_{k}"] = v
+        return a
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, **self.arrays())
+        return path
+
+
+def scheduling_pressures(lin, n_points: int, *, z_max, curl_fraction: float = 1.0, radius: float | None = None,
+                         center_offset: float | None = None, n_path: int = 2):
+    """Default scheduling points for the paper's tasks (pressures, (N, m) Pa): rest, ``n_path`` points on the way
+    to the curled pose (z = s z_curled, s = 1/n_path ... 1), and the rest on the circle task's path (the rest
+    linearization's inverse statics of evenly spaced points of the circle of :func:`softjax.experiments.run_experiment`
+    with the same ``radius`` / ``center_offset`` defaults). ``n_points`` = 1 is the single rest point."""
+    from .. import experiments as X
+
+    m = lin.H.shape[0]
+    z_max = np.broadcast_to(np.asarray(z_max, dtype=np.float64), (m,))
+    if n_points < 1:
+        raise ControlError(f"--schedule-points must be >= 1, got {n_points}")
+    Z = [np.asarray(lin.z0, dtype=np.float64)]
+    zc = X.curled_pressures(lin, z_max=z_max, fraction=curl_fraction)
+    for s in np.linspace(0, 1, n_path + 1)[1:]:
+        if len(Z) < n_points:
+            Z.append(s * zc)
+    n_c = n_points - len(Z)
+    if n_c > 0:
+        i = X._tip_index(lin)
+        tip0 = np.asarray(lin.markers_q0).reshape(-1, 3)[i]
+        reach = float(np.linalg.norm((X.curled_target(lin, z_max=z_max, fraction=curl_fraction) - tip0)[:2]))
+        radius = 0.25 * reach if radius is None else float(radius)
+        center_offset = 1.25 * radius if center_offset is None else float(center_offset)
+        d = X.curl_direction(lin, z_max=z_max)
+        c = tip0 + center_offset * np.array([d[0], d[1], 0.0])
+        phi0 = np.arctan2(-d[1], -d[0])
+        for ph in phi0 + 2 * np.pi * (np.arange(n_c) + 0.5) / n_c:
+            tgt = c + radius * np.array([np.cos(ph), np.sin(ph), 0.0])
+            z, _, _ = X.inverse_statics(lin, tgt, z_max=z_max, axes=(0, 1))
+            Z.append(z)
+    return np.array(Z)
+
+
+def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=None, dt: float = 0.01, z_max=None,
+                         basis=None, n_modes: int = 5, r: int = 10, power: float = 2.0, u_rest=None,
+                         verbose: bool = False, check_eigenvalues: bool = True, **options):
+    """The scheduled family: at each row of ``pressures`` (N, m) Pa, the equilibrium, its linearization (eq. 9),
+    a Galerkin ROM (``basis`` (n, k) common to all points, else the point's ``n_modes`` lowest modes), the
+    certified controller (:func:`~softjax.control.design.synthesize`) and, with ``check_eigenvalues``, the frozen
+    full-order loop's rightmost eigenvalue; ``options`` go to :func:`~softjax.control.design.synthesize` (the
+    same for every point). Returns (ScheduledController, list of linearizations)."""
+    from ..equilibrium import solve_equilibrium
+    from ..linearize import linearize
+    from ..modes import lowest_modes
+    from ..robot import tip_marker
+    from ..rom import reduce_linearization
+    from .analysis import closed_loop_rightmost
+    from .design import synthesize
+
+    t_all = time.perf_counter()
+    Zs = np.atleast_2d(np.asarray(pressures, dtype=np.float64))
+    if Zs.shape[1] != model.m:
+        raise ControlError(f"scheduling pressures have {Zs.shape[1]} columns, the robot has {model.m} cavities")
+    zmax = np.broadcast_to(np.asarray(model.robot.max_pressures if z_max is None else z_max, dtype=np.float64),
+                           (model.m,))
+    if np.any(Zs < 0) or np.any(Zs > zmax[None, :] * (1 + 1e-9)):
+        raise ControlError("scheduling pressures outside [0, max_pressure]")
+    points, lins, tips, gains, per = [], [], [], [], []
+    u = u_rest
+    for i, z in enumerate(Zs):
+        t0 = time.perf_counter()
+        eq = solve_equilibrium(model, material, z, u0=u)
+        if i == 0:
+            u = eq.u
+        lin = linearize(model, eq.u, z, material, alpha=alpha, beta=beta)
+        if basis is None:
+            _, V = lowest_modes(lin.K, lin.M, n_modes)
+        else:
+            V = basis
+        rom = reduce_linearization(lin, V, r)
+        ctrl = synthesize(lin, rom, dt=dt, z_max=zmax, verbose=verbose, **options)
+        row = list(lin.marker_names).index(tip_marker(lin.marker_names))
+        tip = np.asarray(lin.markers_q0).reshape(-1, 3)[row]
+        entry = {"tip_m": tip.tolist(), "pressure_max_pa": float(z.max()),
+                 "certified_rate": float(ctrl.info["certified_rate"]),
+                 "certificate_margin": float(ctrl.info["certificate_margin"])}
+        if check_eigenvalues:
+            ev = closed_loop_rightmost(lin, rom, ctrl.L, k=12)
+            entry["full_order_rightmost"] = float(np.max(ev.real))
+            if not entry["full_order_rightmost"] < 0:
+                raise ControlError(f"scheduling point {i}: frozen full-order loop unstable (rightmost eigenvalue "
+                                   f"{entry['full_order_rightmost']:.3g} 1/s)")
+        entry["seconds"] = time.perf_counter() - t0
+        if verbose:
+            print(f"  point {i}: tip {np.round(tip * 1e3, 1)} mm, certified {entry['certified_rate']:.4f} 1/s, "
+                  f"rightmost {entry.get('full_order_rightmost', float('nan')):.4f} 1/s ({entry['seconds']:.1f} s)")
+        points.append(ctrl)
+        lins.append(lin)
+        tips.append(tip)
+        gains.append(lin.static_gain())
+        per.append(entry)
+    sc = ScheduledController(points=points, tips=np.array(tips), tip_row=row, power=power, gains=np.array(gains),
+                             info={"n_points": len(points), "seconds_total": time.perf_counter() - t_all})
+    sc.point_info = per
+    return sc, lins
