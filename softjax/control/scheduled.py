@@ -32,7 +32,6 @@ from pathlib import Path
 import numpy as np
 from jaxtyping import Float
 
-from .controller import Controller
 from .errors import ControlError
 
 __all__ = ["ScheduledController", "synthesize_scheduled", "scheduling_pressures"]

@@ -235,6 +235,54 @@ def _circle(m) -> list:
     ]
 
 
+def _scheduled(m) -> list:
+    """The gain-scheduled controller beside the single-point one (issue 17)."""
+    t1, ts, ci, cs = m["table1"], m["table1_scheduled"], m["circle"], m["circle_scheduled"]
+    sc = m["scheduled_controller"]
+    pts = sc["points"]
+    rest = np.asarray(pts[0]["tip_m"])
+    reach = [float(np.linalg.norm((np.asarray(p["tip_m"]) - rest)[:2])) for p in pts]
+
+    def row(label, key, fn):
+        return (f"| {label} | {fn(t1['to_rest'], key)} | {fn(ts['to_rest'], key)} | {fn(t1['to_curled'], key)} | "
+                f"{fn(ts['to_curled'], key)} |")
+
+    def pct(r, key):
+        return _pct(r["improvement_percent"][key])
+
+    def settle(r, key):
+        return _fmt(r["closed_loop"]["settling_time_s"], "{:.2f}")
+
+    def itae(r, key):
+        return _fmt(r["closed_loop"]["itae"] * 1e3, "{:.4g}")
+
+    lines = [
+        "## Gain-scheduled control across the workspace (the paper's future work)", "",
+        f"{sc['n_points']} scheduling points — rest, the way to the curled pose and points of the circle task (tips "
+        + ", ".join(f"{100 * r:.1f}" for r in reach) + " cm from the rest tip, horizontally) — each with its own "
+        "linearization (eq. 9), ROM on its 5 lowest modes, certified gain and observer (eqs. 17-20); frozen "
+        "full-order rightmost eigenvalues " + ", ".join(f"{p['full_order_rightmost']:.2f}" for p in pts)
+        + f" 1/s; synthesis {sc['seconds']:.0f} s. Every point's observer runs on the same measurements; the "
+        "pressures are the blend of the points' control laws with inverse-distance weights of the measured tip "
+        "(bumpless by construction); the circle's feedforward is the same blend of the points' inverse statics. "
+        "Certified: each frozen loop; the scheduled loop on the nonlinear plant is checked by these runs only.", "",
+        "| nonlinear plant | to rest, single point | to rest, scheduled | to curled, single point | "
+        "to curled, scheduled |", "|---|---|---|---|---|",
+        row("ITAE closed loop (mm s²)", None, itae),
+        row("ITAE improvement over open loop", "itae", pct),
+        row("3 % settling closed loop (s)", None, settle),
+        row("settling improvement", "settling_time", pct), "",
+        "| circle (max horizontal error after ramp-in, cm) | open loop | closed loop |", "|---|---|---|",
+        f"| single point (feedforward: rest linearization) | {ci['open_loop']['max_error_m'] * 100:.2f} | "
+        f"{ci['closed_loop']['max_error_m'] * 100:.2f} |",
+        f"| scheduled (feedforward: blended local inverse statics) | {cs['open_loop']['max_error_m'] * 100:.2f} | "
+        f"{cs['closed_loop']['max_error_m'] * 100:.2f} |", "",
+        "![to curled, scheduled](fig8_to_curled_scheduled.png)", "", "![circle, scheduled](fig9_circle_scheduled.png)",
+        "",
+    ]
+    return lines
+
+
 def _identification(m) -> list:
     """The identification demo: fitted against hidden parameters, and both controllers on the hidden arm."""
     idr = m["identification"]
@@ -293,6 +341,6 @@ def _run_time(m) -> list:
 
 def report_markdown(m, mesh) -> str:
     """The report (``index.md``) of the metrics dict ``m`` of a run on arm_<mesh>."""
-    lines = (_overview(m, mesh) + _regime(m) + _reduction_and_controller(m) + _table1(m) + _circle(m)
+    lines = (_overview(m, mesh) + _regime(m) + _reduction_and_controller(m) + _table1(m) + _circle(m) + _scheduled(m)
              + _identification(m) + _run_time(m))
     return "\n".join(lines)

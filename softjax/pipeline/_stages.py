@@ -28,7 +28,8 @@ from ..rom import reduce_linearization
 from ..snapshots import generate_snapshots
 
 __all__ = ["TASKS", "run_statics", "run_linearization", "snapshot_amplitude", "run_reduction", "run_synthesis",
-           "run_experiments", "curled_pressures", "write_experiment_figures"]
+           "run_experiments", "run_scheduled", "curled_pressures", "write_experiment_figures",
+           "write_scheduled_figures"]
 
 #: the closed-loop experiments, in the order they run
 TASKS = ("to-rest", "to-curled", "circle")
@@ -187,11 +188,34 @@ def run_synthesis(run: ReproduceRun, lin, red: dict) -> dict:
     return sy
 
 
-def run_experiments(run: ReproduceRun, lin, ctrl) -> dict:
-    """The closed-loop experiments (:data:`TASKS`) on the nonlinear full-order plant, one stage each; with
-    ``run.vtu`` also their VTU series (``vtu/<task>/series.pvd``)."""
+def run_scheduled(run: ReproduceRun, lin, st: dict) -> dict:
+    """The gain-scheduled family (:mod:`softjax.control.scheduled`): rest, the way to the curled pose and points
+    of the circle task, each point's modal ROM, certified controller and full-order check; writes
+    ``ctrl_scheduled.npz``."""
+    from ..control.scheduled import scheduling_pressures, synthesize_scheduled
 
-    S, vtu = run.settings, run.vtu
+    S = run.settings
+
+    def scheduled():
+        Zs = scheduling_pressures(lin, S["schedule_points"], z_max=run.zmax, curl_fraction=S["curl_fraction"],
+                                  radius=S["circle_radius"], center_offset=S["circle_center_offset"],
+                                  n_path=S["schedule_path_points"])
+        sc, _ = synthesize_scheduled(run.model, Zs, z_max=run.zmax, u_rest=st["u"], verbose=False)
+        return {"ctrl": sc, "points": sc.point_info, "seconds": sc.info["seconds_total"]}
+
+    keys = ("schedule_points", "schedule_path_points", "curl_fraction", "circle_radius", "circle_center_offset")
+    sc = run.cache.run("scheduled_synthesis", {k: S[k] for k in keys}, scheduled, deps=("linearization",))
+    sc["ctrl"].save(run.out / "ctrl_scheduled.npz")
+    return sc
+
+
+def run_experiments(run: ReproduceRun, lin, ctrl, *, label: str = "", open_loops: dict | None = None) -> dict:
+    """The closed-loop experiments (:data:`TASKS`) on the nonlinear full-order plant, one stage each; with
+    ``run.vtu`` also their VTU series (``vtu/<task>/series.pvd``). ``label``: a suffix of the stage names (another
+    controller); ``open_loops``: earlier results of the same tasks whose open-loop runs are reused where the
+    feedforward is the same (the pose steps)."""
+
+    S, vtu = run.settings, run.vtu and not label
 
     def experiment(task):
         def fn():
@@ -200,10 +224,14 @@ def run_experiments(run: ReproduceRun, lin, ctrl) -> dict:
                                    period=S["circle_period"], periods=S["circle_periods"],
                                    radius=S["circle_radius"], center_offset=S["circle_center_offset"],
                                    curl_fraction=S["curl_fraction"], progress=True,
-                                   keep_states=S["vtu_stride"] if vtu else None)
+                                   keep_states=S["vtu_stride"] if vtu else None,
+                                   open_loop=(open_loops[task].open_trajectory if open_loops and task != "circle"
+                                              else None))
             if vtu:
                 write_vtu_series(run.out / "vtu" / task, run.model, res.closed_trajectory, run.material)
             res.closed_trajectory = None
+            if label:
+                res.open_trajectory = None
             return res
         return fn
 
@@ -213,7 +241,8 @@ def run_experiments(run: ReproduceRun, lin, ctrl) -> dict:
                                       "circle_center_offset", "curl_fraction")}
         if vtu:  # a run without VTU does not keep the states: asking for them later recomputes the stage
             settings["vtu_stride"] = S["vtu_stride"]
-        exps[task] = run.cache.run(f"experiment_{task}", settings, experiment(task), deps=("synthesis",))
+        deps = ("synthesis",) if not label else ("scheduled_synthesis", "experiment_" + task)
+        exps[task] = run.cache.run(f"experiment{label}_{task}", settings, experiment(task), deps=deps)
     return exps
 
 
@@ -238,3 +267,13 @@ def write_experiment_figures(run: ReproduceRun, st: dict, exps: dict) -> None:
                 + ", ".join(f"{n.replace('cavity_', 'c')} {p / 1e3:.0f}" for n, p in zip(model.cavity_names, zc)
                             if p > 500) + " kPa"])
     plot_workspace(st, exps, model, out / "workspace.png")
+
+
+def write_scheduled_figures(run: ReproduceRun, exps: dict) -> None:
+    """Figs. 7-9 with the gain-scheduled controller (``*_scheduled.png``)."""
+    out = run.out
+    X.plot_experiment(exps["to-rest"], out / "fig7_to_rest_scheduled.png",
+                      title="to rest, gain-scheduled controller, nonlinear full-order plant")
+    X.plot_experiment(exps["to-curled"], out / "fig8_to_curled_scheduled.png",
+                      title="to curled, gain-scheduled controller, nonlinear full-order plant")
+    plot_circle(exps["circle"], out / "fig9_circle_scheduled.png")
