@@ -1,6 +1,6 @@
 """Gain-scheduled control benchmarks (issue 17).
 
-    python bench/bench_scheduled.py [--mesh paper|coarse] [--points 7] [--out results.json]
+    python bench/bench_scheduled.py [--mesh paper|coarse] [--points 11] [--out results.json]
 
 Synthesis of the scheduled family (:func:`softjax.control.synthesize_scheduled`, the points ``softjax reproduce``
 uses: rest, two on the way to the curled pose, the rest on the circle task) point by point: equilibrium,
@@ -39,7 +39,7 @@ def _update_time(ctrl, Y, reps: int = 3):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--mesh", default="paper")
-    ap.add_argument("--points", type=int, default=7)
+    ap.add_argument("--points", type=int, default=11)
     ap.add_argument("--out", default=None, help="JSON results")
     a = ap.parse_args()
     warnings.filterwarnings("ignore")
@@ -62,7 +62,7 @@ def main():
     t = time.perf_counter()
     Zs = scheduling_pressures(lin, a.points, z_max=robot.max_pressures, curl_fraction=S["curl_fraction"],
                               radius=S["circle_radius"], center_offset=S["circle_center_offset"],
-                              n_path=S["schedule_path_points"])
+                              n_path=S["schedule_path_points"], model=model, u_rest=eq.u)
     res["points_s"] = time.perf_counter() - t
     t = time.perf_counter()
     sc, _ = synthesize_scheduled(model, Zs, z_max=robot.max_pressures, u_rest=eq.u)

@@ -41,13 +41,14 @@ def static_gain(lin) -> np.ndarray:
 
 
 def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_max=None, marker: str = "tip",
-                    reg: float = 1e-4, iters: int = 8, tol: float = 1e-5, z_init=None, axes=(0, 1, 2)):
+                    reg: float = 1e-4, iters: int = 8, tol: float = 1e-5, z_init=None, axes=(0, 1, 2), u0=None):
     """Pressures 0 <= z <= z_max putting ``marker`` at ``target`` (m, model frame).
 
     Bounded least squares (scipy lsq_linear) on the linearization's static gain J, min |J dz + p(z) - target|^2 +
     reg |z / z_max|^2 over the coordinates ``axes`` (default x, y, z; (0, 1): horizontal position only); with
     ``model`` given, iterated on the nonlinear equilibrium p(z) (a Gauss-Newton with the linear J, stopping at
-    |p(z) - target| <= tol on those axes). Returns (z, position reached, info)."""
+    |p(z) - target| <= tol on those axes; ``u0``: the first equilibrium's Newton start). Returns (z, position
+    reached, info)."""
     from scipy.optimize import lsq_linear
 
     m = lin.H.shape[0]
@@ -77,7 +78,7 @@ def inverse_statics(lin, target, *, model=None, material=None, gravity=None, z_m
     p = p0 + J @ (z - z0)
     info = {"iterations": 0, "linear_error_m": float(np.linalg.norm((p - target)[ax]))}
     if model is not None:
-        u = None
+        u = u0
         for it in range(1, iters + 1):
             eq = solve_equilibrium(model, material, z, gravity, u0=u)
             u = eq.u

@@ -108,8 +108,13 @@ def test_solver_strategy_passed_as_object(arm_model):
     x1 = sj.factorize(K, sj.NoGilSolver()).solve(b)
     x2 = sj.factorize(K).solve(b)
     np.testing.assert_allclose(x1, x2, rtol=1e-9, atol=1e-12 * np.abs(x2).max())
-    np.testing.assert_allclose(sj.NoGilSolver().factorize(K).solve_rows(np.stack([b, 2 * b])),
-                               np.stack([x2, 2 * x2]), rtol=1e-9, atol=1e-12 * np.abs(x2).max())
+    X = sj.NoGilSolver().factorize(K).solve_rows(np.stack([b, 2 * b]))
+    # two right-hand sides take another BLAS path: compare at the backward-error level (both solves are exact to
+    # round-off) and to the forward error cond(K) eps allows (K's ~1e8: 3.5e-8 measured)
+    K1 = float(abs(K).sum(axis=0).max())  # ||K||_1
+    for x, rhs in zip(X, (b, 2 * b)):  # normwise backward error (Rigal-Gaches) at round-off
+        assert np.linalg.norm(K @ x - rhs, 1) <= 1e-12 * (K1 * np.linalg.norm(x, 1) + np.linalg.norm(rhs, 1))
+    np.testing.assert_allclose(X, np.stack([x2, 2 * x2]), rtol=1e-6, atol=1e-9 * np.abs(x2).max())
 
 
 def test_snapshots_imported_after_jax_use_the_devices_asked_for(tmp_path):

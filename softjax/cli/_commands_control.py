@@ -110,7 +110,7 @@ def _synthesize_scheduled(args, robot, model, lin, rom, options, t0):
     else:
         Zs = scheduling_pressures(lin, args.schedule_points, z_max=robot.max_pressures,
                                   curl_fraction=args.curl_fraction, radius=args.radius,
-                                  center_offset=args.center_offset)
+                                  center_offset=args.center_offset, model=model)
     sc, _ = synthesize_scheduled(model, Zs, dt=args.dt, z_max=robot.max_pressures, basis=rom.basis, r=rom.r,
                                  verbose=not args.json, **options)
     sc.save(args.out)

@@ -215,11 +215,13 @@ class ScheduledController:
 
 
 def scheduling_pressures(lin, n_points: int, *, z_max, curl_fraction: float = 1.0, radius: float | None = None,
-                         center_offset: float | None = None, n_path: int = 2):
+                         center_offset: float | None = None, n_path: int = 2, model=None, u_rest=None):
     """Default scheduling points for the paper's tasks (pressures, (N, m) Pa): rest, ``n_path`` points on the way
     to the curled pose (z = s z_curled, s = 1/n_path ... 1), and the rest on the circle task's path (the rest
     linearization's inverse statics of evenly spaced points of the circle of :func:`softjax.experiments.run_experiment`
-    with the same ``radius`` / ``center_offset`` defaults). ``n_points`` = 1 is the single rest point."""
+    with the same ``radius`` / ``center_offset`` defaults; with ``model``, refined by Newton steps on the nonlinear
+    equilibrium with the local linearization, so that the points lie on the circle). ``n_points`` = 1 is the single
+    rest point."""
     from .. import experiments as X
 
     m = lin.H.shape[0]
@@ -244,8 +246,29 @@ def scheduling_pressures(lin, n_points: int, *, z_max, curl_fraction: float = 1.
         for ph in phi0 + 2 * np.pi * (np.arange(n_c) + 0.5) / n_c:
             tgt = c + radius * np.array([np.cos(ph), np.sin(ph), 0.0])
             z, _, _ = X.inverse_statics(lin, tgt, z_max=z_max, axes=(0, 1))
+            if model is not None:
+                z = _local_inverse_statics(model, tgt, z, z_max, u_rest, lin.alpha, lin.beta)
             Z.append(z)
     return np.array(Z)
+
+
+def _local_inverse_statics(model, target, z, z_max, u0, alpha, beta, *, iters: int = 5, tol: float = 1e-3):
+    """Pressures putting the tip at ``target`` horizontally on the nonlinear equilibrium: Newton steps with the
+    static gain of the linearization at the current equilibrium (the rest one overshoots: the arm softens)."""
+    from .. import experiments as X
+    from ..equilibrium import solve_equilibrium
+    from ..linearize import linearize
+
+    u = u0
+    for _ in range(iters):
+        eq = solve_equilibrium(model, None, z, u0=u)
+        u = eq.u
+        lin = linearize(model, u, z, alpha=alpha, beta=beta)
+        tip = np.asarray(lin.markers_q0).reshape(-1, 3)[X._tip_index(lin)]
+        if np.linalg.norm((tip - target)[:2]) <= tol:
+            break
+        z, _, _ = X.inverse_statics(lin, target, z_max=z_max, axes=(0, 1), z_init=z)
+    return z
 
 
 def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=None, dt: float = 0.01, z_max=None,

@@ -190,7 +190,8 @@ def run_synthesis(run: ReproduceRun, lin, red: dict) -> dict:
 
 def run_scheduled(run: ReproduceRun, lin, st: dict) -> dict:
     """The gain-scheduled family (:mod:`softjax.control.scheduled`): rest, the way to the curled pose and points
-    of the circle task, each point's modal ROM, certified controller and full-order check; writes
+    on the circle task's path (nonlinear equilibria), each point's modal ROM, certified controller and full-order
+    check; writes
     ``ctrl_scheduled.npz``."""
     from ..control.scheduled import scheduling_pressures, synthesize_scheduled
 
@@ -199,7 +200,7 @@ def run_scheduled(run: ReproduceRun, lin, st: dict) -> dict:
     def scheduled():
         Zs = scheduling_pressures(lin, S["schedule_points"], z_max=run.zmax, curl_fraction=S["curl_fraction"],
                                   radius=S["circle_radius"], center_offset=S["circle_center_offset"],
-                                  n_path=S["schedule_path_points"])
+                                  n_path=S["schedule_path_points"], model=run.model, u_rest=st["u"])
         sc, _ = synthesize_scheduled(run.model, Zs, z_max=run.zmax, u_rest=st["u"], verbose=False)
         return {"ctrl": sc, "points": sc.point_info, "seconds": sc.info["seconds_total"]}
 
