@@ -91,13 +91,24 @@ def test_one_point_is_the_single_point_controller(arm_ctrl):
     sc = ScheduledController(points=[ctrl], tips=tip[None], tip_row=row, gains=lin.static_gain()[None])
     res1 = X.run_experiment(lin, ctrl, "to-rest", "linear", duration=1.0)
     res2 = X.run_experiment(lin, sc, "to-rest", "linear", duration=1.0)
-    np.testing.assert_array_equal(res1.closed_pressures, res2.closed_pressures)
-    np.testing.assert_array_equal(res1.closed_tip, res2.closed_tip)
+    # one update on the same state: equal to round-off (the scheduled update is stacked: other order of the sums)
+    rng = np.random.default_rng(2)
+    xi = 1e-3 * rng.standard_normal(ctrl.Aa.shape[0])
+    y = ctrl.y0.reshape(-1, 3) + 1e-3 * rng.standard_normal((len(ctrl.y0) // 3, 3))
+    ref = (0.2 * ctrl.z_max, 1e-3 * rng.standard_normal(len(xi)))
+    ctrl.reset(xi, lambda t: ref)
+    sc.reset(xi, lambda t: ref)
+    np.testing.assert_allclose(sc.control(0.0, y), ctrl.control(0.0, y), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(sc.xi, ctrl.xi, rtol=0, atol=1e-11 * np.abs(ctrl.xi).max())
+    # whole runs: the saturated loop itself amplifies round-off (the single controller with its reference scaled
+    # by 1 + 1e-13 differs by 0.19 Pa, 9e-8 m after 1 s), so they agree to that level
+    np.testing.assert_allclose(res2.closed_pressures, res1.closed_pressures, rtol=0, atol=2.0)
+    np.testing.assert_allclose(res2.closed_tip, res1.closed_tip, rtol=0, atol=1e-6)
     c1 = X.run_experiment(lin, ctrl, "circle", "linear", period=2.0, periods=0)
     c2 = X.run_experiment(lin, sc, "circle", "linear", period=2.0, periods=0)
     # the circle's feedforward: the rest point's inverse statics on its own static gain = the single controller's
     np.testing.assert_allclose(c2.open_pressures, c1.open_pressures, atol=1e-6 * ctrl.z_max.max())
-    np.testing.assert_allclose(c2.closed_tip, c1.closed_tip, atol=1e-8)
+    np.testing.assert_allclose(c2.closed_tip, c1.closed_tip, rtol=0, atol=1e-6)
 
 
 def test_file_round_trip(family, tmp_path):

@@ -108,7 +108,32 @@ class ScheduledController:
         w = d ** -self.power
         return w / w.sum()
 
+    def _stack(self):
+        """The points' runtime matrices stacked (one update = a few matrix-vector products): the blended law
+        z = z0 + u_ref - L_big (w_rep * (xi - xi_ref)) and the observers xi+ = A_big xi + B_big z + c_big + F_big (y - y0_i)_i
+        with A_big = blockdiag(A_a,i - F_i C_a,i), c_big_i = -B_a,i z0_i, F_big = blockdiag(F_i) on the stacked
+        y - y0_i."""
+        n = self._slices[-1].stop
+        m = len(self.z0)
+        L = np.zeros((m, n))
+        A = np.zeros((n, n))
+        for p, sl in zip(self.points, self._slices):
+            L[:, sl.start:sl.start + p.r] = p.L
+            if p.disturbance_compensation:
+                L[:, sl.start + p.r:sl.stop] = p.Bv_pinv
+            A[sl, sl] = p.Aa - p.F @ p.Ca
+        self._L, self._A = L, A
+        self._B = np.vstack([p.Ba for p in self.points])
+        npy = self.points[0].F.shape[1]
+        self._F = np.zeros((n, len(self.points) * npy))  # blockdiag(F_i), applied to (y - y0_i) stacked
+        for i, (p, sl) in enumerate(zip(self.points, self._slices)):
+            self._F[sl, i * npy:(i + 1) * npy] = p.F
+        self._Y0 = np.stack([np.asarray(p.y0, dtype=np.float64).reshape(-1) for p in self.points])
+        self._c = np.concatenate([-p.Ba @ p.z0 for p in self.points])
+        self._sizes = np.array([sl.stop - sl.start for sl in self._slices])
+
     def reset(self, xi0=None, reference=None):
+        self._stack()
         n = self._slices[-1].stop
         self.xi = np.zeros(n) if xi0 is None else np.array(xi0, dtype=np.float64).reshape(n)
         self.reference = reference
@@ -124,11 +149,10 @@ class ScheduledController:
         else:
             u_ref, xi_ref = np.zeros(len(self.z0)), self.steady_state(np.zeros(len(self.z0)), None)
         w = self.weights(y.reshape(-1, 3)[self.tip_row])
-        z = np.zeros(len(self.z0))
-        for wi, p, sl in zip(w, self.points, self._slices):
-            z += wi * (p.z0 + p.law(self.xi[sl], u_ref + self.z0 - p.z0, xi_ref[sl]))
-        z = np.clip(z, 0.0, self.z_max)
-        self.xi = np.concatenate([p.observe(self.xi[sl], z, y) for p, sl in zip(self.points, self._slices)])
+        # sum_i w_i (z0_i + u_i) with u_i = (u_ref + z0 - z0_i) - L_i (x_hat_i - x_ref_i): eq. 18 at every point
+        z = np.clip(self.z0 + u_ref - self._L @ (np.repeat(w, self._sizes) * (self.xi - xi_ref)), 0.0, self.z_max)
+        # eq. 17 at every point, y - y0_i formed first (F y and F y0 are ~1e3 times their difference)
+        self.xi = self._A @ self.xi + self._B @ z + self._c + self._F @ (y.reshape(1, -1) - self._Y0).reshape(-1)
         self.log_t.append(float(t))
         self.log_z.append(z)
         self.log_xi.append(self.xi.copy())
