@@ -174,3 +174,18 @@ def test_synthesize_cli_schedule_points(arm_ctrl, tmp_path, capsys):
                      "--duration", "2", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["improvement_percent"]["itae"] > 30
+
+
+@pytest.mark.slow
+def test_scheduled_reaches_the_curled_pose_on_the_nonlinear_plant(arm_robot, arm_model, arm_gravity, arm_ctrl):
+    """Where the single rest point settles 6.8 cm off the curled target (test_control's xfail), three scheduled
+    points (rest, half way, the curled pose) reach it."""
+    lin = arm_ctrl[0]
+    Zs = scheduling_pressures(lin, 3, z_max=arm_robot.max_pressures)
+    sc, _ = synthesize_scheduled(arm_model, Zs, z_max=arm_robot.max_pressures, u_rest=arm_gravity.u)
+    res = X.run_experiment(lin, sc, "to-curled", "nonlinear", model=arm_model, duration=8.0)
+    m = res.metrics
+    assert m["step_m"] > 0.10
+    assert m["closed_loop"]["settling_time_s"] is not None
+    assert np.linalg.norm(res.closed_tip[-1] - res.reference[-1]) < 1e-3
+    assert res.closed_pressures.min() >= 0 and np.all(res.closed_pressures <= sc.z_max[None, :])
