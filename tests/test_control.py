@@ -232,7 +232,8 @@ def test_synthesize_and_experiment_cli(arm_ctrl, tmp_path, capsys):
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["to-rest", pytest.param("to-curled", marks=pytest.mark.xfail(
     strict=True, reason="the paper's limitation, stronger on the calibrated arm: the single linearization at rest "
-                        "settles 6.8 cm off the curled target on arm_coarse (README); gain scheduling is to fix it"))])
+                        "settles 6.8 cm off the curled target on arm_coarse (README); the scheduled controller reaches it "
+                        "(test_scheduled.py)"))])
 def test_closed_loop_beats_open_loop_on_arm_nonlinear(arm_model, arm_ctrl, task):
     lin, rom, ctrl = arm_ctrl
     res = X.run_experiment(lin, ctrl, task, "nonlinear", model=arm_model, duration=8.0)
