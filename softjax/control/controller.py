@@ -19,8 +19,35 @@ from .errors import ControlError
 __all__ = ["Controller", "load_controller"]
 
 
+def scalar_info(info: dict) -> dict:
+    """The scalar entries of a synthesis info dict, as ``info_<name>`` file keys."""
+    return {f"info_{k}": v for k, v in info.items() if isinstance(v, (int, float, np.floating, np.integer, bool))}
+
+
+class SampledFeedback:
+    """What every runtime controller shares: sampling at its period h inside a simulation, and its file (from
+    ``arrays()``). Subclasses provide ``h``, ``control(t, y)`` and ``arrays()``."""
+
+    def feedback(self):
+        """Callable for ``Simulator.run(feedback=...)``: samples every h, holds z in between."""
+
+        def fb(t, y):
+            if self._z is None or t >= self._next - 1e-9 * self.h:
+                self._z = self.control(t, y)
+                self._next = t + self.h
+            return self._z
+
+        return fb
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, **self.arrays())
+        return path
+
+
 @dataclasses.dataclass(eq=False)
-class Controller:
+class Controller(SampledFeedback):
     """Discrete observer-based controller (eqs. 17-18) at period h; pressures z = clip(z0 + u, 0, z_max).
 
     State: xi_hat = (x_r_hat, w_hat). Per sample (marker positions y, (markers, 3), in m):
@@ -88,17 +115,6 @@ class Controller:
         self.log_xi.append(self.xi.copy())
         return z
 
-    def feedback(self):
-        """Callable for ``Simulator.run(feedback=...)``: samples every h, holds z in between."""
-
-        def fb(t, y):
-            if self._z is None or t >= self._next - 1e-9 * self.h:
-                self._z = self.control(t, y)
-                self._next = t + self.h
-            return self._z
-
-        return fb
-
     def steady_state(self, u, y):
         """Observer fixed point xi* for constant input u (= z - z0, Pa) and measured marker positions y (m):
         (I - A_a + F C_a) xi* = B_a u + F (y - y0). Used as reference: a plant equilibrium (u, y) is then an
@@ -123,20 +139,11 @@ class Controller:
                       disturbance_compensation=self.disturbance_compensation)
         if self.P_d is not None:
             arrays["P_d"] = self.P_d
-        for k, v in self.info.items():
-            if isinstance(v, (int, float, np.floating, np.integer, bool)):
-                arrays[f"info_{k}"] = v
+        arrays.update(scalar_info(self.info))
         if self.rom is not None:
             for k, v in self.rom.arrays().items():
                 arrays[f"rom_{k}"] = v
         return arrays
-
-    def save(self, path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, **self.arrays())
-        return path
-
 
 def _controller_from(raw: dict, path) -> Controller:
     missing = [k for k in ("L", "F", "Aa", "Ba", "Ca", "y0", "z0", "z_max", "h") if k not in raw]

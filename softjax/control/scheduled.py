@@ -27,18 +27,18 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float
 
+from .controller import SampledFeedback, scalar_info
 from .errors import ControlError
 
 __all__ = ["ScheduledController", "synthesize_scheduled", "scheduling_pressures"]
 
 
 @dataclasses.dataclass(eq=False)
-class ScheduledController:
+class ScheduledController(SampledFeedback):
     """Blend of frozen-point controllers (module docstring). ``points[0]`` defines the input convention of
     :meth:`steady_state` and ``reference`` (u = z - z0 with z0 = points[0].z0, as a single :class:`Controller`)."""
 
@@ -49,6 +49,7 @@ class ScheduledController:
     axes: tuple = (0, 1)
     gains: np.ndarray | None = None  # (N, p, m) full-order static gains (m/Pa), for the quasi-static feedforward
     info: dict = dataclasses.field(default_factory=dict)
+    point_info: list = dataclasses.field(default_factory=list)  # synthesize_scheduled's per-point numbers
 
     def __post_init__(self):
         if not self.points:
@@ -159,20 +160,9 @@ class ScheduledController:
         self.log_w.append(w)
         return z
 
-    def feedback(self):
-        """Callable for ``Simulator.run(feedback=...)``: samples every h, holds z in between."""
-
-        def fb(t, y):
-            if self._z is None or t >= self._next - 1e-9 * self.h:
-                self._z = self.control(t, y)
-                self._next = t + self.h
-            return self._z
-
-        return fb
-
     def steady_state(self, u, y) -> np.ndarray:
-        """Every point's observer fixed point for constant pressures z = z0 + u and markers y (None: each point's
-        own y0 + its ROM's static response), stacked."""
+        """Every point's observer fixed point for constant pressures z = z0 + u and markers y, stacked (y None:
+        zeros, i.e. each point holds its own linearization point)."""
         z = self.z0 + np.asarray(u, dtype=np.float64)
         out = []
         for p in self.points:
@@ -226,16 +216,8 @@ class ScheduledController:
             a["gains"] = self.gains
         for i, p in enumerate(self.points):
             a.update({f"p{i}_{k}": v for k, v in p.arrays().items()})
-        for k, v in self.info.items():
-            if isinstance(v, (int, float, np.floating, np.integer, bool)):
-                a[f"info_{k}"] = v
+        a.update(scalar_info(self.info))
         return a
-
-    def save(self, path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, **self.arrays())
-        return path
 
 
 def scheduling_pressures(lin, n_points: int, *, z_max, curl_fraction: float = 1.0, radius: float | None = None,
@@ -354,6 +336,6 @@ def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=No
         gains.append(lin.static_gain())
         per.append(entry)
     sc = ScheduledController(points=points, tips=np.array(tips), tip_row=row, power=power, gains=np.array(gains),
-                             info={"n_points": len(points), "seconds_total": time.perf_counter() - t_all})
-    sc.point_info = per
+                             info={"n_points": len(points), "seconds_total": time.perf_counter() - t_all},
+                             point_info=per)
     return sc, lins

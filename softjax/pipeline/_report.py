@@ -333,7 +333,7 @@ def _run_time(m) -> list:
         "Cached stages show the time they took when they were computed; a rerun with unchanged inputs takes seconds. "
         "The nonlinear closed-loop experiments dominate: every plant step is a Newton solve of the full-order model.",
         "",
-        "Files: `metrics.json`, `lin.npz`, `rom.npz`, `ctrl.npz`, `equilibrium_gravity.vtu`"
+        "Files: `metrics.json`, `lin.npz`, `rom.npz`, `ctrl.npz`, `ctrl_scheduled.npz`, `equilibrium_gravity.vtu`"
         + (", `vtu/<task>/series.pvd` (closed-loop runs, ParaView)." if m.get("vtu_series") else
            "; VTU series of the closed-loop runs with `softjax reproduce --vtu`."), "",
     ]
