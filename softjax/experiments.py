@@ -22,7 +22,7 @@ from .robot import tip_marker
 from .schedule import PressureSchedule
 
 __all__ = ["inverse_statics", "tracking_metrics", "curled_target", "curled_pressures", "curl_direction",
-           "static_gain", "ExperimentResult", "run_experiment", "plot_experiment",
+           "static_gain", "ExperimentResult", "run_experiment", "plot_experiment", "mismatch_study",
            "TASKS", "PLANTS"]
 
 TASKS = ("to-rest", "to-curled", "circle")
@@ -219,13 +219,21 @@ class ExperimentResult:
         return self.metrics
 
 
-def _plant(lin, plant, dt, model=None, material=None):
+def _plant(lin, plant, dt, model=None, material=None, mismatch=None):
     if plant == "linear":
+        if mismatch:
+            raise SoftjaxError("plant mismatch (E, damping factors) needs the nonlinear plant")
         return LinearSimulator(lin, dt)
     if plant == "nonlinear":
         if model is None:
             raise SoftjaxError("the nonlinear plant needs the FE model (robot)")
         q0u = (np.asarray(lin.q0) - np.asarray(lin.rest)).reshape(-1)[lin.free_dofs]
+        if mismatch:  # the plant differs from the controller's model: its own material, damping, rest state
+            mat = (material if material is not None else model.robot.material)
+            mat = mat._replace(young_modulus=mat.young_modulus * mismatch.get("E", 1.0))
+            d = mismatch.get("damping", 1.0)
+            return NonlinearSimulator(model, dt, material=mat, alpha=lin.alpha * d, beta=lin.beta * d,
+                                      reference_z=np.asarray(lin.z0))
         return NonlinearSimulator(model, dt, material=material, alpha=lin.alpha, beta=lin.beta,
                                   reference_u=q0u, reference_z=np.asarray(lin.z0))
     raise SoftjaxError(f"unknown plant {plant!r} (linear, nonlinear)")
@@ -236,7 +244,8 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
                    center_offset: float | None = None, curl_fraction: float = 1.0, period: float = 4.0,
                    periods: int = 2, noise: float = 0.0, seed: int = 0,
                    progress: bool = False, keep_states: int | None = None, open_loop=None,
-                   valve_time_constant: float = 0.0) -> ExperimentResult:
+                   valve_time_constant: float = 0.0, feedforward: str = "quasi-static",
+                   plant_mismatch: dict | None = None) -> ExperimentResult:
     """One experiment, open loop and closed loop, on the full-order plant (eq. 19 linear, eq. 1 nonlinear).
 
     to-rest: start at the plant's equilibrium under z_curled, command z = 0 (rest); to-curled: start at rest,
@@ -253,7 +262,13 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
     trajectory of an earlier run of the same task, plant and settings (``result.open_trajectory``), reused instead
     of simulated again (e.g. to compare two controllers). ``valve_time_constant`` (s): the cavity pressures follow
     the commanded ones (open-loop schedule or controller output) through a first-order lag, the proportional
-    valves' and tubing's response; 0 = ideal valves. The controller's observer is not told (unmodelled)."""
+    valves' and tubing's response; 0 = ideal valves. The controller's observer is not told (unmodelled).
+    ``feedforward`` (circle): ``"quasi-static"`` (inverse statics at each reference sample) or ``"dynamic"`` (the
+    controller's reduced inverse dynamics with the full-order static correction,
+    :mod:`softjax.control.feedforward`). ``plant_mismatch`` (nonlinear plant only): ``{"E": f_E, "damping": f_d}``
+    scales the plant's Young's modulus and both Rayleigh coefficients against the controller's model; targets
+    (the pose tasks' target tip, the circle's rest tip) then come from the controller's model, while the plant
+    starts from its own equilibrium."""
     if task not in TASKS:
         raise SoftjaxError(f"unknown task {task!r} ({', '.join(TASKS)})")
     t_start = time.perf_counter()
@@ -265,15 +280,25 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
     rom = ctrl.rom
     if rom is None:
         raise SoftjaxError("controller file has no ROM (needed for the reference state)")
-    sim = _plant(lin, plant, dt, model, material)
+    if feedforward not in ("quasi-static", "dynamic"):
+        raise SoftjaxError(f"unknown feedforward {feedforward!r} (quasi-static, dynamic)")
+    mismatch = {k: float(v) for k, v in (plant_mismatch or {}).items()}
+    if set(mismatch) - {"E", "damping"} or any(not v > 0 for v in mismatch.values()):
+        raise SoftjaxError(f"plant mismatch {plant_mismatch!r}: give positive factors for 'E' and/or 'damping'")
+    mismatch = {k: v for k, v in mismatch.items() if v != 1.0}
+    sim = _plant(lin, plant, dt, model, material, mismatch)
     rng = np.random.default_rng(seed)
     z0 = np.asarray(lin.z0, dtype=np.float64)
 
-    def equilibrium_tip(z):
+    def equilibrium_tip(z, of="plant"):
+        """Markers (markers, 3) m at the equilibrium under z of the plant, or ("model") of the controller's model."""
         if plant == "linear":
             d = sim.equilibrium(z)
             return (np.asarray(lin.markers_q0) + lin.C[:, lin.n:] @ d).reshape(-1, 3), {"d0": d}
-        eq = solve_equilibrium(model, sim.material, z, np.asarray(sim.g), u0=sim.reference_u)
+        if of == "model" and mismatch:
+            eq = solve_equilibrium(model, material, z, np.asarray(sim.g), u0=sim.reference_u)
+        else:
+            eq = solve_equilibrium(model, sim.material, z, np.asarray(sim.g), u0=sim.reference_u)
         return np.asarray(model.marker_positions(eq.u)), {"u0": eq.u}
 
     if task in ("to-rest", "to-curled"):
@@ -285,7 +310,7 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         z_curled = np.asarray(z_curled, dtype=np.float64)
         z_from, z_to = (z_curled, z0) if task == "to-rest" else (z0, z_curled)
         duration = 8.0 if duration is None else float(duration)
-        y_target, _ = equilibrium_tip(z_to)
+        y_target, _ = equilibrium_tip(z_to, "model")
         y_from, init = equilibrium_tip(z_from)
         sched = PressureSchedule.constant(z_to, names)
         u_ref = z_to - z0
@@ -304,7 +329,8 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
             raise SoftjaxError(f"circle: radius {radius} m must be > 0 and centre offset {center_offset} m >= 0")
         z_rest = z0
         y_rest, init = equilibrium_tip(z_rest)
-        rest_tip = y_rest[tip_i]
+        y_rest_model = equilibrium_tip(z_rest, "model")[0] if mismatch else y_rest
+        rest_tip = y_rest_model[tip_i]
         dirn = curl_direction(lin, z_max=ctrl.z_max)
         c = rest_tip + center_offset * np.array([dirn[0], dirn[1], 0.0])
         phi0 = np.arctan2(-dirn[1], -dirn[0])  # start on the circle's point nearest the rest tip
@@ -320,12 +346,17 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
 
         tg = np.arange(0.0, duration + 0.5 * h, min(0.05, period / 40))
         P = ref_fn(tg)
-        if hasattr(ctrl, "quasi_static"):  # scheduled: the blend of the points' local inverse statics
+        p_lin0 = np.asarray(lin.markers_q0).reshape(-1, 3)[tip_i]
+        ff_info = {}
+        if feedforward == "dynamic" and hasattr(ctrl, "quasi_static"):  # scheduled: blend of the points' own
+            Z, Y, ff_info = ctrl.dynamic_feedforward(tg, P)
+        elif feedforward == "dynamic":  # relative to the linear model's own rest tip, as the quasi-static one
+            Z, Y, ff_info = ctrl.dynamic_feedforward(tg, P - rest_tip + p_lin0, static_gain=static_gain(lin))
+        elif hasattr(ctrl, "quasi_static"):  # scheduled: the blend of the points' local inverse statics
             Z, Y = ctrl.quasi_static(P)
         else:
             Z = np.empty((len(tg), m))
             zprev = None
-            p_lin0 = np.asarray(lin.markers_q0).reshape(-1, 3)[tip_i]
             for j, p in enumerate(P):
                 # feedforward relative to the linear model's own rest tip (its q0 is the nonlinear rest equilibrium)
                 Z[j], _, _ = inverse_statics(lin, p - rest_tip + p_lin0, z_max=ctrl.z_max, z_init=zprev, axes=(0, 1))
@@ -342,7 +373,7 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
             a = (t - tg[j]) / (tg[j + 1] - tg[j])
             return (1 - a) * U[j] + a * U[j + 1], (1 - a) * Xs[j] + a * Xs[j + 1]
 
-        xi0 = ctrl.steady_state(np.zeros(m), y_rest)
+        xi0 = ctrl.steady_state(np.zeros(m), y_rest)  # the observer starts from the measured rest
         after = period
 
     kw = {"d0": init["d0"]} if plant == "linear" else {"u0": init["u0"]}  # start at the plant's own equilibrium
@@ -403,10 +434,48 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         metrics["error_axes"] = "xy"
         zff = sched.sample(times)
         metrics["feedforward_pressure_max_pa"] = float(zff.max())
+        metrics["feedforward"] = feedforward
+        if "max_error_m" in ff_info:
+            metrics["feedforward_model_error_m"] = ff_info["max_error_m"]
+        if "seconds" in ff_info:
+            metrics["feedforward_seconds"] = ff_info["seconds"]
+    if mismatch:
+        metrics["plant_mismatch"] = mismatch
     return ExperimentResult(task, plant, times, ref, tr_o.markers[:, tip_i], tr_c.markers[:, tip_i], zc,
                             np.array(ctrl.log_t), sched.sample(times), metrics, time.perf_counter() - t_start,
                             tr_o.markers, tr_c.markers, tr_c if keep_states else None, tr_o,
                             tuple(lin.actuator_names))
+
+
+def mismatch_study(lin, ctrl, model, *, corners, noise: float = 2e-4, material=None, tasks=TASKS, done=None,
+                   on_result=None, **experiment_kw) -> list:
+    """Robustness (issue 17): every task on the nonlinear plant whose Young's modulus and Rayleigh damping are
+    ``corners`` [(f_E, f_damping), ...] times the controller's model, with ``noise`` (m) marker noise seen by the
+    controller (:func:`run_experiment` with ``plant_mismatch``). ``done``: results of an earlier call (a list of
+    entries as returned) skipped here; ``on_result(entries)`` after each task (checkpoint). Returns one entry per
+    corner: {"E_factor", "damping_factor", "noise_m", <task>: metrics, "better_than_open_loop": {task: bool}} —
+    better = closed-loop ITAE and (circle) max error below the open loop's."""
+    entries = [dict(e) for e in (done or [])]
+    for fE, fd in corners:
+        e = next((x for x in entries if x["E_factor"] == fE and x["damping_factor"] == fd), None)
+        if e is None:
+            e = {"E_factor": float(fE), "damping_factor": float(fd), "noise_m": float(noise), "better_than_open_loop": {}}
+            entries.append(e)
+        for task in tasks:
+            key = task.replace("-", "_")
+            if key in e:
+                continue
+            r = run_experiment(lin, ctrl, task, "nonlinear", model=model, material=material, noise=noise,
+                               plant_mismatch={"E": fE, "damping": fd}, **experiment_kw.get(task, {}))
+            mt = r.metrics
+            e[key] = mt
+            better = mt["closed_loop"]["itae"] < mt["open_loop"]["itae"]
+            if task == "circle":
+                better = better and mt["closed_loop"]["max_error_m"] < mt["open_loop"]["max_error_m"]
+            e["better_than_open_loop"][key] = bool(better)
+            if on_result is not None:
+                on_result(entries)
+    return entries
 
 
 def plot_experiment(res: ExperimentResult, path, *, title: str | None = None):

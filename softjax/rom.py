@@ -14,8 +14,9 @@ Two projections W_r (both satisfy W_r^T V_r = I):
 Outputs y = C V_r x_r (eq. 12 without the neglected part) are marker *positions* y0 + C V_r x_r here.
 Discretization (:meth:`ReducedModel.discretize`) matches the full-order integrators of :mod:`softjax.dynamics`:
 ``"trapezoidal"`` (Tustin with input averaging, x1 = Ad x0 + B0 u0 + B1 u1 — the same map as Newmark average
-acceleration on the second-order form), ``"backward-euler"``, or ``"zoh"`` (exact for piecewise-constant input,
-for digital control). The neglected-state couplings W_r^T A V_rbar, W_rbar^T A V_r, W_rbar^T A V_rbar, C V_rbar
+acceleration on the second-order form), ``"backward-euler"``, ``"zoh"`` (exact for piecewise-constant input,
+for digital control) or ``"foh"`` (exact for piecewise-linear input, the pressure schedules' ``"linear"``
+interpolation; used by the dynamic feedforward). The neglected-state couplings W_r^T A V_rbar, W_rbar^T A V_r, W_rbar^T A V_rbar, C V_rbar
 are available as matrix-free operators (:meth:`ReducedModel.coupling_operators`), with x_rbar represented by its
 full-space image V_rbar x_rbar = (I - V_r W_r^T) x; nothing 2n x 2n is formed.
 """
@@ -184,8 +185,14 @@ class ReducedModel:
             m = self.B.shape[1]
             E = sla.expm(np.block([[self.A, self.B], [np.zeros((m, r + m))]]) * h)
             Ad, B0, B1 = E[:r, :r], E[:r, r:], np.zeros_like(self.B)
+        elif method == "foh":  # u linear between samples: x1 = e^{Ah} x0 + (Ga - Gb) u0 + Gb u1
+            m = self.B.shape[1]
+            Z = np.zeros
+            E = sla.expm(np.block([[self.A, self.B, Z((r, m))], [Z((m, r + m)), np.eye(m)], [Z((m, r + 2 * m))]]) * h)
+            Ga, Gb = E[:r, r:r + m], E[:r, r + m:] / h
+            Ad, B0, B1 = E[:r, :r], Ga - Gb, Gb
         else:
-            raise SoftjaxError(f"unknown discretization {method!r} (trapezoidal, backward-euler, zoh)")
+            raise SoftjaxError(f"unknown discretization {method!r} (trapezoidal, backward-euler, zoh, foh)")
         return DiscreteROM(Ad, B0, B1, self.C, self.y0, h, method)
 
     def simulate(self, schedule, duration: float, dt: float, *, method: str = "trapezoidal", initial="reference"):

@@ -138,7 +138,9 @@ def cmd_experiment(args):
     res = run_experiment(lin, ctrl, args.task, args.plant, model=model, material=robot.material, dt=args.dt,
                          duration=args.duration, target=target, radius=args.radius,
                          center_offset=args.center_offset, period=args.period, noise=args.noise,
-                         valve_time_constant=args.valve_time_constant, progress=not args.json)
+                         valve_time_constant=args.valve_time_constant, progress=not args.json,
+                         feedforward=args.feedforward,
+                         plant_mismatch={"E": args.plant_young_factor, "damping": args.plant_damping_factor})
     if args.plot:
         plot_experiment(res, args.plot)
     if args.json:

@@ -132,6 +132,29 @@ class Controller(SampledFeedback):
         Xs[:, :k] = np.gradient(Xs[:, k:2 * k], np.asarray(times, dtype=np.float64), axis=0)
         return Xs
 
+    def dynamic_feedforward(self, times, targets, *, static_gain=None, axes=(0, 1), reg: float = 1e-4,
+                            smooth: float = 0.0, exact: bool = False):
+        """Feedforward of tip targets (T, 3) m on the uniform grid ``times``: the bounded inverse dynamics of this
+        controller's ROM with the static correction from ``static_gain`` (the full-order C_d K^-1 H^T, (p, m) m/Pa)
+        (:func:`~softjax.control.feedforward.inverse_dynamics`, its ``exact`` option), tracking the tip on ``axes``.
+        Returns (Z (T, m) Pa,
+        Y (T, p) m the model's predicted markers, info)."""
+        from ..robot import tip_marker
+        from .feedforward import inverse_dynamics
+
+        if self.rom is None:
+            raise ControlError("dynamic feedforward: the controller has no ROM")
+        names = list(self.rom.marker_names)
+        row = names.index(tip_marker(names))
+        targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
+        scale = None  # as inverse statics: the largest tip displacement (x, y or z) of one cavity at max_pressure
+        if static_gain is not None:
+            scale = float(np.max(np.abs(np.asarray(static_gain)[3 * row:3 * row + 3] * self.z_max[None, :])))
+        Z, info = inverse_dynamics(self.rom, times, targets[:, list(axes)], z_max=self.z_max,
+                                   rows=[3 * row + a for a in axes], static_gain=static_gain, reg=reg, smooth=smooth,
+                                   exact=exact, scale=scale)
+        return Z, info.pop("Y"), info
+
     def arrays(self) -> dict:
         """The controller file's arrays (:meth:`save`)."""
         arrays = dict(L=self.L, F=self.F, Aa=self.Aa, Ba=self.Ba, Ca=self.Ca, y0=self.y0, z0=self.z0,

@@ -209,6 +209,35 @@ class ScheduledController(SampledFeedback):
             Z[j], Y[j] = np.clip(zj, 0.0, zm), yj
         return Z, Y
 
+    def dynamic_feedforward(self, times, targets, *, axes=None, reg: float = 1e-4, smooth: float = 0.0,
+                            exact: bool = False, min_weight: float = 1e-6):
+        """Feedforward of tip targets (T, 3) m on the uniform grid ``times``: every point's bounded inverse dynamics
+        on its own ROM with its full-order static correction (:meth:`Controller.dynamic_feedforward`), blended
+        with the weights of the targets, z(t) = sum_i w_i(target(t)) z_i(t) (the same blend as
+        :meth:`quasi_static`, which it becomes for slow references). Points whose weight stays below
+        ``min_weight`` along the whole path are skipped. Returns (Z (T, m) Pa, Y (T, p) m, info)."""
+        if self.gains is None:
+            raise ControlError("this scheduled controller has no static gains (dynamic feedforward)")
+        axes = self.axes if axes is None else axes
+        targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
+        W = np.array([self.weights(t) for t in targets])  # (T, N)
+        Z = np.zeros((len(targets), len(self.z0)))
+        Y = np.zeros((len(targets), self.gains.shape[1]))
+        per = []
+        for i, p in enumerate(self.points):
+            if W[:, i].max() < min_weight:
+                per.append(None)
+                continue
+            Zi, Yi, inf = p.dynamic_feedforward(times, targets, static_gain=self.gains[i], axes=axes, reg=reg,
+                                                smooth=smooth, exact=exact)
+            Z += W[:, i:i + 1] * Zi
+            Y += W[:, i:i + 1] * Yi
+            per.append(inf)
+        used = [x for x in per if x is not None]
+        info = {"points_used": len(used), "modes": [x["mode"] for x in used],
+                "seconds": float(sum(x["seconds"] for x in used)), "per_point": per}
+        return np.clip(Z, 0.0, self.z_max[None, :]), Y, info
+
     def arrays(self) -> dict:
         a = {"scheduled_points": self.n_points, "tips": self.tips, "tip_row": self.tip_row, "power": self.power,
              "axes": np.asarray(self.axes)}

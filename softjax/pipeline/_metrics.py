@@ -16,9 +16,9 @@ __all__ = ["collect_metrics", "check_contract_keys"]
 
 
 def collect_metrics(run: ReproduceRun, st: dict, li: dict, red: dict, sy: dict, exps: dict, idr: dict, sch: dict,
-                    exps_s: dict) -> dict:
+                    exps_s: dict, mis: dict) -> dict:
     """The metrics dict from the stages' results (statics, linearization, reduction, synthesis, experiments,
-    identification, the scheduled controller and its experiments)."""
+    identification, the scheduled controller, its experiments and the mismatch study)."""
 
     model, robot, zmax, cache = run.model, run.robot, run.zmax, run.cache
     freqs, rom = li["freqs"], red["rom"]
@@ -52,6 +52,7 @@ def collect_metrics(run: ReproduceRun, st: dict, li: dict, red: dict, sy: dict, 
         "table1_scheduled": {"to_rest": exps_s["to-rest"].metrics, "to_curled": exps_s["to-curled"].metrics},
         "circle_scheduled": {**exps_s["circle"].metrics, "paper_max_error_m": PAPER_CIRCLE_MAX_ERROR_M},
         "scheduled_controller": {"n_points": len(sch["points"]), "points": sch["points"], "seconds": sch["seconds"]},
+        "mismatch_study": mis,
         "identification": idr,
         "paper_table1": PAPER_TABLE1,
         "timings_s": cache.timings, "cached": cache.cached, "total_s": time.perf_counter() - run.t_start,
@@ -67,7 +68,7 @@ def check_contract_keys(m):
     need += [("table1_scheduled", t, k) for t in ("to_rest", "to_curled") for k in ("open_loop", "closed_loop",
                                                                                     "improvement_percent", "step_m")]
     need += [("circle_scheduled", k) for k in ("open_loop", "closed_loop", "radius_m", "center_offset_m")]
-    need += [("identification",)]
+    need += [("identification",), ("mismatch_study", "corners")]
     for path in need:
         d = m
         for k in path:

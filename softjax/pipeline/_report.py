@@ -212,6 +212,38 @@ def _table1(m) -> list:
     return lines
 
 
+def _ff_text(c, model: str) -> str:
+    if c.get("feedforward") == "dynamic":
+        return (f"bounded inverse dynamics of the controller's ROM with the full-order static correction of {model} "
+                "(`softjax.control.feedforward`)")
+    return f"inverse statics on {model}"
+
+
+def _mismatch(m) -> list:
+    """The scheduled controller on mismatched plants with marker noise (issue 17)."""
+    mm = m.get("mismatch_study")
+    if not mm:
+        return []
+    lines = [
+        "## Robustness: plant off the controller's model", "",
+        f"The scheduled controller (designed on the nominal model) on nonlinear plants whose Young's modulus and "
+        f"Rayleigh damping (both α and β) are scaled as below, with {mm['noise_m'] * 1e3:.1f} mm marker noise "
+        "seen by the controller. Targets come from the controller's model (the plant's own pose differs), the "
+        "plant starts from its own equilibrium; the open loop applies the same pressures without feedback.", "",
+        "| plant E, damping | to rest ITAE / settling improvement | to curled ITAE / settling improvement | "
+        "circle max error open → closed (cm) | better than open loop on every task |", "|---|---|---|---|---|",
+    ]
+    for e in mm["corners"]:
+        tr, tc, ci = e["to_rest"], e["to_curled"], e["circle"]
+        lines.append(
+            f"| ×{e['E_factor']:.2f}, ×{e['damping_factor']:.2f} | {_pct(tr['improvement_percent']['itae'])} / "
+            f"{_pct(tr['improvement_percent']['settling_time'])} | {_pct(tc['improvement_percent']['itae'])} / "
+            f"{_pct(tc['improvement_percent']['settling_time'])} | {ci['open_loop']['max_error_m'] * 100:.2f} → "
+            f"{ci['closed_loop']['max_error_m'] * 100:.2f} | {'yes' if all(e['better_than_open_loop'].values()) else 'no'} |")
+    lines += ["", "Better = lower closed-loop ITAE (and, on the circle, lower max error) than the open loop.", ""]
+    return lines
+
+
 def _circle(m) -> list:
     """Circle tracking (Fig. 9): max error open vs closed loop against the paper's."""
     ci = m["circle"]
@@ -219,7 +251,7 @@ def _circle(m) -> list:
         "## Circle tracking (Fig. 9)", "",
         f"Horizontal circle of radius {ci['radius_m'] * 100:.1f} cm, centre {ci['center_offset_m'] * 100:.1f} cm from "
         f"the rest tip towards the curled side, period {ci['period_s']:.1f} s (one period of spiral-in from the rest "
-        "tip, then tracking); feedforward from inverse statics on the linearization at rest (open loop = "
+        "tip, then tracking); feedforward: " + _ff_text(ci, "the linearization at rest") + " (open loop = "
         "feedforward). Max horizontal tip error after the ramp-in:", "",
         "| | open loop | closed loop | paper (closed loop, simulation) |", "|---|---|---|---|",
         f"| max error (cm) | {ci['open_loop']['max_error_m'] * 100:.2f} | {ci['closed_loop']['max_error_m'] * 100:.2f} "
@@ -264,7 +296,9 @@ def _scheduled(m) -> list:
         "full-order rightmost eigenvalues " + ", ".join(f"{p['full_order_rightmost']:.2f}" for p in pts)
         + f" 1/s; synthesis {sc['seconds']:.0f} s. Every point's observer runs on the same measurements; the "
         "pressures are the blend of the points' control laws with inverse-distance weights of the measured tip "
-        "(bumpless by construction); the circle's feedforward is the same blend of the points' inverse statics. "
+        "(bumpless by construction); the circle's feedforward is the same blend of the points' "
+        + ("bounded reduced inverse dynamics (each with its full-order static correction). "
+           if cs.get("feedforward") == "dynamic" else "inverse statics. ") +
         "Certified: each frozen loop; the scheduled loop on the nonlinear plant is checked by these runs only.", "",
         "| nonlinear plant | to rest, single point | to rest, scheduled | to curled, single point | "
         "to curled, scheduled |", "|---|---|---|---|---|",
@@ -273,9 +307,9 @@ def _scheduled(m) -> list:
         row("3 % settling closed loop (s)", None, settle),
         row("settling improvement", "settling_time", pct), "",
         "| circle (max horizontal error after ramp-in, cm) | open loop | closed loop |", "|---|---|---|",
-        f"| single point (feedforward: rest linearization) | {ci['open_loop']['max_error_m'] * 100:.2f} | "
+        f"| single point (feedforward on the rest linearization) | {ci['open_loop']['max_error_m'] * 100:.2f} | "
         f"{ci['closed_loop']['max_error_m'] * 100:.2f} |",
-        f"| scheduled (feedforward: blended local inverse statics) | {cs['open_loop']['max_error_m'] * 100:.2f} | "
+        f"| scheduled (blended local feedforward) | {cs['open_loop']['max_error_m'] * 100:.2f} | "
         f"{cs['closed_loop']['max_error_m'] * 100:.2f} |", "",
         "![to curled, scheduled](fig8_to_curled_scheduled.png)", "", "![circle, scheduled](fig9_circle_scheduled.png)",
         "",
@@ -342,5 +376,5 @@ def _run_time(m) -> list:
 def report_markdown(m, mesh) -> str:
     """The report (``index.md``) of the metrics dict ``m`` of a run on arm_<mesh>."""
     lines = (_overview(m, mesh) + _regime(m) + _reduction_and_controller(m) + _table1(m) + _circle(m) + _scheduled(m)
-             + _identification(m) + _run_time(m))
+             + _mismatch(m) + _identification(m) + _run_time(m))
     return "\n".join(lines)

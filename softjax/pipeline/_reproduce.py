@@ -10,8 +10,8 @@ from ._identification import run_identification
 from ._metrics import check_contract_keys, collect_metrics
 from ._report import report_markdown
 from ._run import start_run
-from ._stages import (curled_pressures, run_experiments, run_linearization, run_reduction, run_scheduled,
-                      run_statics, run_synthesis, write_experiment_figures, write_scheduled_figures)
+from ._stages import (curled_pressures, run_experiments, run_linearization, run_mismatch, run_reduction,
+                      run_scheduled, run_statics, run_synthesis, write_experiment_figures, write_scheduled_figures)
 
 __all__ = ["reproduce"]
 
@@ -29,8 +29,9 @@ def reproduce(mesh: str = "coarse", out: Path = Path("report"), *, stages: str =
     sch = run_scheduled(run, li["lin"], st)
     exps_s = run_experiments(run, li["lin"], sch["ctrl"], label="_scheduled", open_loops=exps)
     write_scheduled_figures(run, exps_s)
+    mis = run_mismatch(run, li["lin"], sch["ctrl"])
     idr = run_identification(run, red["rom"], sy["ctrl"], curled_pressures(exps))
-    metrics = collect_metrics(run, st, li, red, sy, exps, idr, sch, exps_s)
+    metrics = collect_metrics(run, st, li, red, sy, exps, idr, sch, exps_s, mis)
     check_contract_keys(metrics)
     (run.out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
     (run.out / "index.md").write_text(report_markdown(metrics, mesh))

@@ -225,6 +225,7 @@ def run_experiments(run: ReproduceRun, lin, ctrl, *, label: str = "", open_loops
                                    period=S["circle_period"], periods=S["circle_periods"],
                                    radius=S["circle_radius"], center_offset=S["circle_center_offset"],
                                    curl_fraction=S["curl_fraction"], progress=True,
+                                   feedforward=S["circle_feedforward"] if task == "circle" else "quasi-static",
                                    keep_states=S["vtu_stride"] if vtu else None,
                                    open_loop=(open_loops[task].open_trajectory if open_loops and task != "circle"
                                               else None))
@@ -240,11 +241,35 @@ def run_experiments(run: ReproduceRun, lin, ctrl, *, label: str = "", open_loops
     for task in TASKS:
         settings = {k: S[k] for k in ("pose_duration", "circle_period", "circle_periods", "circle_radius",
                                       "circle_center_offset", "curl_fraction")}
+        if task == "circle":
+            settings["feedforward"] = S["circle_feedforward"]
         if vtu:  # a run without VTU does not keep the states: asking for them later recomputes the stage
             settings["vtu_stride"] = S["vtu_stride"]
         deps = ("synthesis",) if not label else ("scheduled_synthesis", "experiment_" + task)
         exps[task] = run.cache.run(f"experiment{label}_{task}", settings, experiment(task), deps=deps)
     return exps
+
+
+def run_mismatch(run: ReproduceRun, lin, ctrl) -> dict:
+    """Robustness of the scheduled controller (issue 17): every task on the nonlinear plant with its E and Rayleigh
+    damping ``mismatch_corners`` times the controller's model and ``mismatch_noise`` marker noise
+    (:func:`softjax.experiments.mismatch_study`), one stage per corner."""
+    S = run.settings
+    pose = dict(duration=S["pose_duration"], curl_fraction=S["curl_fraction"])
+    kw = {"to-rest": pose, "to-curled": pose,
+          "circle": dict(period=S["circle_period"], periods=S["circle_periods"], radius=S["circle_radius"],
+                         center_offset=S["circle_center_offset"], curl_fraction=S["curl_fraction"],
+                         feedforward=S["circle_feedforward"])}
+    entries = []
+    for fE, fd in S["mismatch_corners"]:
+        settings = {"corner": (fE, fd), "noise": S["mismatch_noise"], **{k: S[k] for k in (
+            "pose_duration", "circle_period", "circle_periods", "circle_radius", "circle_center_offset",
+            "curl_fraction", "circle_feedforward")}}
+        entries += run.cache.run(f"mismatch_E{fE:g}_d{fd:g}", settings, lambda c=(fE, fd): X.mismatch_study(
+            lin, ctrl, run.model, corners=[c], noise=S["mismatch_noise"], material=run.material, **kw),
+            deps=("scheduled_synthesis",))
+    return {"controller": "scheduled", "noise_m": S["mismatch_noise"], "corners": entries,
+            "better_than_open_loop_everywhere": all(all(e["better_than_open_loop"].values()) for e in entries)}
 
 
 def curled_pressures(exps: dict) -> np.ndarray:

@@ -1,0 +1,151 @@
+"""Dynamic feedforward (issue 17): the reduced model's bounded inverse dynamics tracks the reference on that model
+to round-off (checked against an independent continuous-time simulation), keeps the full-order static gain, beats
+inverse statics on a fast reference, falls back to least squares when the reference is out of reach, and the
+scheduled blend becomes the single point's solution with one point."""
+
+import numpy as np
+import pytest
+from scipy import signal
+
+import softjax as sj
+from softjax.control import ControlError
+from softjax.control.feedforward import feedforward_model, inverse_dynamics
+from softjax.control.scheduled import ScheduledController
+from softjax.robot import tip_marker
+
+
+def _tip_rows(lin):
+    i = list(lin.marker_names).index(tip_marker(lin.marker_names))
+    return i, [3 * i, 3 * i + 1]
+
+
+def _circle(lin, radius, period, duration, h):
+    i, _ = _tip_rows(lin)
+    tip0 = np.asarray(lin.markers_q0).reshape(-1, 3)[i]
+    t = np.arange(0.0, duration + 0.5 * h, h)
+    s = np.clip(t / period, 0, 1)
+    s = s * s * (3 - 2 * s)
+    ph = 2 * np.pi * t / period
+    P = tip0[None, :] + s[:, None] * radius * np.stack([np.cos(ph) - 1, np.sin(ph), 0 * t], axis=1)
+    return t, P
+
+
+def test_foh_discretization_is_exact_for_linear_inputs(arm_ctrl):
+    _, rom, _ = arm_ctrl
+    h = 0.05
+    d = rom.discretize(h, "foh")
+    rng = np.random.default_rng(1)
+    U = rng.uniform(0, 2e4, (21, rom.B.shape[1]))
+    t = np.arange(21) * h
+    Y = d.simulate(U)
+    _, y_ref, _ = signal.lsim(signal.StateSpace(rom.A, rom.B, rom.C, np.zeros((rom.C.shape[0], rom.B.shape[1]))),
+                              U, t, interp=True)
+    np.testing.assert_allclose(Y - rom.y0, y_ref, atol=1e-12 * np.abs(y_ref).max() + 1e-15)
+
+
+def test_inverse_dynamics_tracks_on_the_reduced_model_to_round_off(arm_ctrl, arm_robot):
+    lin, rom, ctrl = arm_ctrl
+    _, rows = _tip_rows(lin)
+    G = lin.static_gain()
+    h = 0.05
+    t, P = _circle(lin, 0.004, 1.0, 2.0, h)  # 1 Hz: dynamics matter, within the actuators' reach
+    Z, info = inverse_dynamics(rom, t, P[:, :2], z_max=arm_robot.max_pressures, rows=rows, static_gain=G,
+                               exact=True)
+    assert info["mode"] == "exact"
+    assert np.all(Z >= 0) and np.all(Z <= np.asarray(arm_robot.max_pressures) + 1e-9)
+    scale = np.abs(P[:, :2] - P[0, :2]).max()
+    assert info["max_error_m"] < 1e-10 * scale
+    # independent: the continuous-time ROM (+ static correction) under linearly interpolated pressures
+    _, _, _, C, D, S = feedforward_model(rom, h, G)
+    U = Z - rom.z0[None, :]
+    _, y, _ = signal.lsim(signal.StateSpace(rom.A, rom.B, C[rows], D[rows]), U, t, X0=S @ U[0], interp=True)
+    np.testing.assert_allclose(y + rom.y0[rows][None, :], P[:, :2], rtol=0, atol=1e-9 * scale)
+    # the static correction gives the model the full-order static gain
+    np.testing.assert_allclose(C @ S + D, G, rtol=1e-10, atol=1e-12 * np.abs(G).max())
+
+
+def test_inverse_dynamics_beats_inverse_statics_on_a_fast_reference(arm_ctrl, arm_robot):
+    """On the model itself, the quasi-static schedule lags a 1 Hz circle; the dynamic one does not."""
+    lin, rom, ctrl = arm_ctrl
+    i, rows = _tip_rows(lin)
+    G = lin.static_gain()
+    t, P = _circle(lin, 0.004, 1.0, 2.0, 0.05)
+    Zd, info = inverse_dynamics(rom, t, P[:, :2], z_max=arm_robot.max_pressures, rows=rows, static_gain=G,
+                                exact=True)
+    from softjax import experiments as X
+
+    Zq = np.array([X.inverse_statics(lin, p, z_max=arm_robot.max_pressures, axes=(0, 1))[0] for p in P])
+    Ad, B0, B1, C, D, S = feedforward_model(rom, 0.05, G)
+
+    def run(Z):
+        U = Z - rom.z0[None, :]
+        x = S @ U[0]
+        out = [C[rows] @ x + D[rows] @ U[0]]
+        for k in range(len(t) - 1):
+            x = Ad @ x + B0 @ U[k] + B1 @ U[k + 1]
+            out.append(C[rows] @ x + D[rows] @ U[k + 1])
+        return np.array(out) + rom.y0[rows][None, :]
+
+    eq = np.abs(run(Zq) - P[:, :2]).max()
+    ed = np.abs(run(Zd) - P[:, :2]).max()
+    print(f"1 Hz circle r 4 mm on the ROM: quasi-static max error {eq * 1e3:.3f} mm, dynamic {ed * 1e3:.2e} mm")
+    assert ed < 1e-6 * eq and eq > 1e-4  # the quasi-static lag is > 0.1 mm
+
+
+def test_slow_reference_gives_the_inverse_statics(arm_ctrl, arm_robot):
+    """The default (penalised) formulation is inverse statics at every sample plus what the dynamics need: on a
+    reference 100x slower than the first mode it is the bounded inverse statics."""
+    lin, rom, ctrl = arm_ctrl
+    from softjax import experiments as X
+
+    t, P = _circle(lin, 0.004, 200.0, 200.0, 5.0)
+    Zd, Y, info = ctrl.dynamic_feedforward(t, P, static_gain=lin.static_gain())
+    assert info["mode"] == "least-squares"
+    Zq = np.array([X.inverse_statics(lin, p, z_max=arm_robot.max_pressures, axes=(0, 1))[0] for p in P])
+    zm = np.asarray(arm_robot.max_pressures) * np.ones(Zq.shape[1])
+    assert np.abs(Zd - Zq).max() < 2e-3 * zm.max()
+    assert np.abs(Zq).max() > 0.05 * zm.max()
+
+
+def test_unreachable_reference_falls_back_to_least_squares(arm_ctrl, arm_robot):
+    lin, rom, ctrl = arm_ctrl
+    _, rows = _tip_rows(lin)
+    t, P = _circle(lin, 0.5, 1.0, 1.0, 0.05)  # 50 cm: far beyond the linear reach at max_pressure
+    Z, info = inverse_dynamics(rom, t, P[:, :2], z_max=arm_robot.max_pressures, rows=rows,
+                               static_gain=lin.static_gain(), exact=True)
+    assert info["mode"] == "least-squares"
+    assert np.all(Z >= 0) and np.all(Z <= np.asarray(arm_robot.max_pressures) + 1e-9)
+    assert info["saturated_fraction"] > 0.1
+
+
+def test_scheduled_blend_with_one_point_is_the_point(arm_ctrl):
+    lin, rom, ctrl = arm_ctrl
+    i, _ = _tip_rows(lin)
+    sc = ScheduledController(points=[ctrl], tips=np.asarray(lin.markers_q0).reshape(-1, 3)[i][None], tip_row=i,
+                             gains=lin.static_gain()[None])
+    t, P = _circle(lin, 0.003, 2.0, 2.0, 0.1)
+    Z1, Y1, _ = ctrl.dynamic_feedforward(t, P, static_gain=lin.static_gain())
+    Zs, Ys, info = sc.dynamic_feedforward(t, P)
+    assert info["points_used"] == 1
+    np.testing.assert_allclose(Zs, Z1, rtol=0, atol=1e-9 * np.abs(Z1).max())
+    np.testing.assert_allclose(Ys, Y1, rtol=0, atol=1e-12)
+
+
+def test_bad_feedforward_inputs(arm_ctrl, arm_robot):
+    lin, rom, ctrl = arm_ctrl
+    _, rows = _tip_rows(lin)
+    t = np.array([0.0, 0.1, 0.3])
+    with pytest.raises(ControlError, match="uniform"):
+        inverse_dynamics(rom, t, np.zeros((3, 2)), z_max=arm_robot.max_pressures, rows=rows)
+    with pytest.raises(ControlError, match="shape"):
+        inverse_dynamics(rom, np.arange(3) * 0.1, np.zeros((4, 2)), z_max=arm_robot.max_pressures, rows=rows)
+    with pytest.raises(ControlError, match="non-finite"):
+        inverse_dynamics(rom, np.arange(2) * 0.1, np.full((2, 2), np.nan), z_max=arm_robot.max_pressures, rows=rows)
+    from softjax import experiments as X
+
+    with pytest.raises(sj.SoftjaxError, match="feedforward"):
+        X.run_experiment(lin, ctrl, "circle", "linear", feedforward="magic")
+    with pytest.raises(sj.SoftjaxError, match="nonlinear plant"):
+        X.run_experiment(lin, ctrl, "circle", "linear", plant_mismatch={"E": 1.2})
+    with pytest.raises(sj.SoftjaxError, match="positive factors"):
+        X.run_experiment(lin, ctrl, "circle", "linear", plant_mismatch={"nu": 1.2})
