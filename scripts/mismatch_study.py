@@ -28,6 +28,8 @@ def main():
     ap.add_argument("--corners", default="1.2,1.2;1.2,0.8;0.8,1.2;0.8,0.8", help="f_E,f_damping;...")
     ap.add_argument("--noise", type=float, default=2e-4, help="marker noise, m")
     ap.add_argument("--feedforward", default="dynamic", choices=("dynamic", "quasi-static"))
+    ap.add_argument("--curl-fraction", type=float, default=None,
+                    help="pose tasks' fraction of the curled pressures (default: reproduce's mismatch_curl_fraction)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     rep = Path(a.report)
@@ -38,7 +40,8 @@ def main():
     lin = load_linearization(rep / "lin.npz")
     ctrl = load_controller(rep / a.controller)
     S = experiment_settings(a.mesh)
-    pose = dict(duration=S["pose_duration"], curl_fraction=S["curl_fraction"])
+    cf = S["mismatch_curl_fraction"] if a.curl_fraction is None else a.curl_fraction
+    pose = dict(duration=S["pose_duration"], curl_fraction=cf)
     kw = {"to-rest": pose, "to-curled": pose,
           "circle": dict(period=S["circle_period"], periods=S["circle_periods"], radius=S["circle_radius"],
                          center_offset=S["circle_center_offset"], curl_fraction=S["curl_fraction"],
@@ -47,7 +50,7 @@ def main():
     done = json.loads(out.read_text())["corners"] if out.exists() else None
 
     def save(entries):
-        out.write_text(json.dumps({"mesh": a.mesh, "controller": a.controller, "noise_m": a.noise,
+        out.write_text(json.dumps({"mesh": a.mesh, "controller": a.controller, "noise_m": a.noise, "curl_fraction": cf,
                                    "feedforward": a.feedforward, "corners": entries}, indent=1))
 
     entries = X.mismatch_study(lin, ctrl, model, corners=corners, noise=a.noise, material=robot.material, done=done,
@@ -56,10 +59,11 @@ def main():
     for e in entries:
         row = [f"E x{e['E_factor']:.1f}, damping x{e['damping_factor']:.1f}:"]
         for t in ("to_rest", "to_curled"):
-            row.append(f"{t} ITAE {e[t]['improvement_percent']['itae']:.1f} %")
+            row.append(f"{t} " + (e[t]["error"] if "error" in e[t] else
+                                  f"ITAE {e[t]['improvement_percent']['itae']:.1f} %"))
         c = e["circle"]
-        row.append(f"circle max error {1e2 * c['open_loop']['max_error_m']:.2f} -> "
-                   f"{1e2 * c['closed_loop']['max_error_m']:.2f} cm")
+        row.append("circle " + (c["error"] if "error" in c else f"max error {1e2 * c['open_loop']['max_error_m']:.2f}"
+                                f" -> {1e2 * c['closed_loop']['max_error_m']:.2f} cm"))
         print("  ".join(row), "better on every task:", all(e["better_than_open_loop"].values()))
     print("wrote", out)
 

@@ -454,7 +454,8 @@ def mismatch_study(lin, ctrl, model, *, corners, noise: float = 2e-4, material=N
     controller (:func:`run_experiment` with ``plant_mismatch``). ``done``: results of an earlier call (a list of
     entries as returned) skipped here; ``on_result(entries)`` after each task (checkpoint). Returns one entry per
     corner: {"E_factor", "damping_factor", "noise_m", <task>: metrics, "better_than_open_loop": {task: bool}} —
-    better = closed-loop ITAE and (circle) max error below the open loop's."""
+    better = closed-loop ITAE and (circle) max error below the open loop's. A task the plant cannot do (no
+    equilibrium, a diverging Newton solve) gives {"error": message} and counts as not better."""
     entries = [dict(e) for e in (done or [])]
     for fE, fd in corners:
         e = next((x for x in entries if x["E_factor"] == fE and x["damping_factor"] == fd), None)
@@ -465,8 +466,15 @@ def mismatch_study(lin, ctrl, model, *, corners, noise: float = 2e-4, material=N
             key = task.replace("-", "_")
             if key in e:
                 continue
-            r = run_experiment(lin, ctrl, task, "nonlinear", model=model, material=material, noise=noise,
-                               plant_mismatch={"E": fE, "damping": fd}, **experiment_kw.get(task, {}))
+            try:
+                r = run_experiment(lin, ctrl, task, "nonlinear", model=model, material=material, noise=noise,
+                                   plant_mismatch={"E": fE, "damping": fd}, **experiment_kw.get(task, {}))
+            except SoftjaxError as err:  # e.g. a softer plant has no equilibrium at these pressures
+                e[key] = {"error": str(err).splitlines()[0]}
+                e["better_than_open_loop"][key] = False
+                if on_result is not None:
+                    on_result(entries)
+                continue
             mt = r.metrics
             e[key] = mt
             better = mt["closed_loop"]["itae"] < mt["open_loop"]["itae"]

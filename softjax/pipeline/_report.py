@@ -229,17 +229,26 @@ def _mismatch(m) -> list:
         f"The scheduled controller (designed on the nominal model) on nonlinear plants whose Young's modulus and "
         f"Rayleigh damping (both α and β) are scaled as below, with {mm['noise_m'] * 1e3:.1f} mm marker noise "
         "seen by the controller. Targets come from the controller's model (the plant's own pose differs), the "
-        "plant starts from its own equilibrium; the open loop applies the same pressures without feedback.", "",
+        "plant starts from its own equilibrium; the open loop applies the same pressures without feedback. The "
+        f"pose tasks at {100 * mm.get('curl_fraction', 1.0):.0f} % of the curled pressures (at full max_pressure "
+        "the 20 % softer arm has no equilibrium: a cavity balloons past its limit point).", "",
         "| plant E, damping | to rest ITAE / settling improvement | to curled ITAE / settling improvement | "
         "circle max error open → closed (cm) | better than open loop on every task |", "|---|---|---|---|---|",
     ]
+    def pose(r):
+        if "error" in r:
+            return "failed: " + r["error"]
+        return f"{_pct(r['improvement_percent']['itae'])} / {_pct(r['improvement_percent']['settling_time'])}"
+
+    def circ(r):
+        if "error" in r:
+            return "failed: " + r["error"]
+        return f"{r['open_loop']['max_error_m'] * 100:.2f} → {r['closed_loop']['max_error_m'] * 100:.2f}"
+
     for e in mm["corners"]:
-        tr, tc, ci = e["to_rest"], e["to_curled"], e["circle"]
-        lines.append(
-            f"| ×{e['E_factor']:.2f}, ×{e['damping_factor']:.2f} | {_pct(tr['improvement_percent']['itae'])} / "
-            f"{_pct(tr['improvement_percent']['settling_time'])} | {_pct(tc['improvement_percent']['itae'])} / "
-            f"{_pct(tc['improvement_percent']['settling_time'])} | {ci['open_loop']['max_error_m'] * 100:.2f} → "
-            f"{ci['closed_loop']['max_error_m'] * 100:.2f} | {'yes' if all(e['better_than_open_loop'].values()) else 'no'} |")
+        lines.append(f"| ×{e['E_factor']:.2f}, ×{e['damping_factor']:.2f} | {pose(e['to_rest'])} | "
+                     f"{pose(e['to_curled'])} | {circ(e['circle'])} | "
+                     f"{'yes' if all(e['better_than_open_loop'].values()) else 'no'} |")
     lines += ["", "Better = lower closed-loop ITAE (and, on the circle, lower max error) than the open loop.", ""]
     return lines
 

@@ -253,9 +253,11 @@ def run_experiments(run: ReproduceRun, lin, ctrl, *, label: str = "", open_loops
 def run_mismatch(run: ReproduceRun, lin, ctrl) -> dict:
     """Robustness of the scheduled controller (issue 17): every task on the nonlinear plant with its E and Rayleigh
     damping ``mismatch_corners`` times the controller's model and ``mismatch_noise`` marker noise
-    (:func:`softjax.experiments.mismatch_study`), one stage per corner."""
+    (:func:`softjax.experiments.mismatch_study`), one stage per corner. The pose tasks at ``mismatch_curl_fraction``
+    of the curled pressures: at full max_pressure the 20 % softer arm has no equilibrium (a cavity balloons past
+    its limit point at 170 kPa on arm_coarse)."""
     S = run.settings
-    pose = dict(duration=S["pose_duration"], curl_fraction=S["curl_fraction"])
+    pose = dict(duration=S["pose_duration"], curl_fraction=S["mismatch_curl_fraction"])
     kw = {"to-rest": pose, "to-curled": pose,
           "circle": dict(period=S["circle_period"], periods=S["circle_periods"], radius=S["circle_radius"],
                          center_offset=S["circle_center_offset"], curl_fraction=S["curl_fraction"],
@@ -264,11 +266,12 @@ def run_mismatch(run: ReproduceRun, lin, ctrl) -> dict:
     for fE, fd in S["mismatch_corners"]:
         settings = {"corner": (fE, fd), "noise": S["mismatch_noise"], **{k: S[k] for k in (
             "pose_duration", "circle_period", "circle_periods", "circle_radius", "circle_center_offset",
-            "curl_fraction", "circle_feedforward")}}
+            "mismatch_curl_fraction", "circle_feedforward")}}
         entries += run.cache.run(f"mismatch_E{fE:g}_d{fd:g}", settings, lambda c=(fE, fd): X.mismatch_study(
             lin, ctrl, run.model, corners=[c], noise=S["mismatch_noise"], material=run.material, **kw),
             deps=("scheduled_synthesis",))
-    return {"controller": "scheduled", "noise_m": S["mismatch_noise"], "corners": entries,
+    return {"controller": "scheduled", "noise_m": S["mismatch_noise"], "curl_fraction": S["mismatch_curl_fraction"],
+            "corners": entries,
             "better_than_open_loop_everywhere": all(all(e["better_than_open_loop"].values()) for e in entries)}
 
 
