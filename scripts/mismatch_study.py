@@ -17,7 +17,7 @@ from softjax import experiments as X
 from softjax.control import load_controller
 from softjax.linearize import load_linearization
 from softjax.pipeline import experiment_settings
-from softjax.pipeline._config import shipped_robot_path
+from softjax.pipeline._config import shipped_robot_path, task_options
 
 
 def main():
@@ -41,11 +41,7 @@ def main():
     ctrl = load_controller(rep / a.controller)
     S = experiment_settings(a.mesh)
     cf = S["mismatch_curl_fraction"] if a.curl_fraction is None else a.curl_fraction
-    pose = dict(duration=S["pose_duration"], curl_fraction=cf)
-    kw = {"to-rest": pose, "to-curled": pose,
-          "circle": dict(period=S["circle_period"], periods=S["circle_periods"], radius=S["circle_radius"],
-                         center_offset=S["circle_center_offset"], curl_fraction=S["curl_fraction"],
-                         feedforward=a.feedforward)}
+    kw = task_options({**S, "circle_feedforward": a.feedforward}, curl_fraction=cf)
     corners = [tuple(float(x) for x in c.split(",")) for c in a.corners.split(";")]
     done = json.loads(out.read_text())["corners"] if out.exists() else None
 

@@ -170,6 +170,7 @@ def tracking_metrics(times, tip, ref, *, settle: bool = True, after: float = 0.0
     mask = t >= after - 1e-12
     out["max_error_m"] = float(e[mask].max())
     out["initial_error_m"] = float(e[0])
+    out["final_error_m"] = float(e[-1])
     return out
 
 

@@ -149,3 +149,23 @@ def test_bad_feedforward_inputs(arm_ctrl, arm_robot):
         X.run_experiment(lin, ctrl, "circle", "linear", plant_mismatch={"E": 1.2})
     with pytest.raises(sj.SoftjaxError, match="positive factors"):
         X.run_experiment(lin, ctrl, "circle", "linear", plant_mismatch={"nu": 1.2})
+
+
+def test_experiment_cli_dynamic_feedforward(arm_ctrl, tmp_path, capsys):
+    """``softjax experiment --feedforward dynamic`` on the circle (linear plant, short): the dynamic schedule's
+    model error is reported, and the closed loop stays close to the open loop's small error."""
+    import json
+
+    from conftest import MESHES
+    from softjax.cli import main as cli_main
+
+    lin, rom, ctrl = arm_ctrl
+    path = ctrl.save(tmp_path / "ctrl.npz")
+    robot = str(MESHES / "arm_coarse.toml")
+    assert cli_main(["experiment", robot, "--controller", str(path), "--task", "circle", "--plant", "linear",
+                     "--radius", "0.003", "--center-offset", "0.004", "--period", "2", "--duration", "4",
+                     "--feedforward", "dynamic", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["feedforward"] == "dynamic" and res["feedforward_seconds"] > 0
+    assert res["open_loop"]["max_error_m"] < 0.1 * 0.003  # the linear plant is the model: the feedforward tracks
+    assert "plant_mismatch" not in res

@@ -10,7 +10,7 @@ from ..errors import SoftjaxError
 
 __all__ = ["PAPER_TABLE1", "PAPER_CIRCLE_MAX_ERROR_M", "HIDDEN_FACTORS", "FITTED", "ID_PRESSURE_FRACTION",
            "ID_VALVE_BANDWIDTH_HZ", "ID_TRUTH_DT", "ID_FRAME_OFFSET", "ID_CLOCK_OFFSET_S", "shipped_robot_path",
-           "experiment_settings", "hidden_parameters"]
+           "experiment_settings", "hidden_parameters", "task_options"]
 
 PAPER_TABLE1 = {"to_rest": {"itae_open": 691.52, "itae_closed": 224.56, "itae_pct": 67.53, "ts_open": 6.53,
                             "ts_closed": 2.7, "ts_pct": 58.65},
@@ -56,6 +56,18 @@ def experiment_settings(mesh):
                 id_max_iter=200, vtu_stride=25, schedule_points=11, schedule_path_points=2,
                 circle_feedforward="dynamic", mismatch_corners=((1.2, 0.8), (0.8, 1.2)), mismatch_noise=2e-4,
                 mismatch_curl_fraction=0.8)
+
+
+def task_options(settings: dict, *, curl_fraction: float | None = None) -> dict:
+    """:func:`softjax.experiments.run_experiment` keywords of each task from the experiment settings (the pose
+    tasks' duration and curl fraction, the circle's geometry, period and feedforward)."""
+    S = settings
+    pose = dict(duration=S["pose_duration"], curl_fraction=S["curl_fraction"] if curl_fraction is None
+                else curl_fraction)
+    return {"to-rest": pose, "to-curled": dict(pose),
+            "circle": dict(period=S["circle_period"], periods=S["circle_periods"], radius=S["circle_radius"],
+                           center_offset=S["circle_center_offset"], curl_fraction=S["curl_fraction"],
+                           feedforward=S["circle_feedforward"])}
 
 
 def hidden_parameters(robot) -> dict:

@@ -238,7 +238,9 @@ def _mismatch(m) -> list:
     def pose(r):
         if "error" in r:
             return "failed: " + r["error"]
-        return f"{_pct(r['improvement_percent']['itae'])} / {_pct(r['improvement_percent']['settling_time'])}"
+        fe = [r[k].get("final_error_m") for k in ("open_loop", "closed_loop")]
+        end = f" (final error {fe[0] * 1e3:.1f} → {fe[1] * 1e3:.1f} mm)" if None not in fe else ""
+        return f"{_pct(r['improvement_percent']['itae'])} / {_pct(r['improvement_percent']['settling_time'])}{end}"
 
     def circ(r):
         if "error" in r:

@@ -15,6 +15,7 @@ import numpy as np
 
 from ._figures import plot_circle, plot_open_loop, plot_singular_values, plot_workspace, render_arm
 from ._run import ReproduceRun
+from ._config import task_options
 from .. import control as C
 from .. import experiments as X
 from ..equilibrium import solve_equilibrium
@@ -257,11 +258,7 @@ def run_mismatch(run: ReproduceRun, lin, ctrl) -> dict:
     of the curled pressures: at full max_pressure the 20 % softer arm has no equilibrium (a cavity balloons past
     its limit point at 170 kPa on arm_coarse)."""
     S = run.settings
-    pose = dict(duration=S["pose_duration"], curl_fraction=S["mismatch_curl_fraction"])
-    kw = {"to-rest": pose, "to-curled": pose,
-          "circle": dict(period=S["circle_period"], periods=S["circle_periods"], radius=S["circle_radius"],
-                         center_offset=S["circle_center_offset"], curl_fraction=S["curl_fraction"],
-                         feedforward=S["circle_feedforward"])}
+    kw = task_options(S, curl_fraction=S["mismatch_curl_fraction"])
     entries = []
     for fE, fd in S["mismatch_corners"]:
         settings = {"corner": (fE, fd), "noise": S["mismatch_noise"], **{k: S[k] for k in (
