@@ -189,3 +189,21 @@ def test_scheduled_reaches_the_curled_pose_on_the_nonlinear_plant(arm_robot, arm
     assert m["closed_loop"]["settling_time_s"] is not None
     assert np.linalg.norm(res.closed_tip[-1] - res.reference[-1]) < 1e-3
     assert res.closed_pressures.min() >= 0 and np.all(res.closed_pressures <= sc.z_max[None, :])
+
+
+def test_plant_damping_points_keep_the_plants_D_and_model_the_creep(arm_robot, arm_model, arm_gravity, arm_ctrl):
+    """damping="plant": every point linearizes the nonlinear plant with its own constant Rayleigh D (rest
+    stiffness), the curled point's basis gains the slow overdamped (creep) vector, and each frozen loop is still
+    certified and checked."""
+    lin = arm_ctrl[0]
+    Zs = scheduling_pressures(lin, 2, z_max=arm_robot.max_pressures, curl_fraction=0.5, n_path=1)
+    sc, lins = synthesize_scheduled(arm_model, Zs, z_max=arm_robot.max_pressures, u_rest=arm_gravity.u,
+                                    damping="plant")
+    D_plant = sj.dynamics.NonlinearSimulator(arm_model, 0.01, reference_u=arm_gravity.u).D
+    for L in lins:
+        assert abs(L.D - D_plant).max() <= 1e-12 * abs(D_plant).max()
+    assert sc.point_info[0]["creep_vectors"] == 0 and sc.point_info[1]["creep_vectors"] >= 1
+    assert sc.points[1].rom.k == 5 + sc.point_info[1]["creep_vectors"]
+    assert all(p["full_order_rightmost"] < 0 for p in sc.point_info)
+    with pytest.raises(C.ControlError, match="damping"):
+        synthesize_scheduled(arm_model, Zs[:1], damping="tangent")

@@ -112,7 +112,7 @@ def _synthesize_scheduled(args, robot, model, lin, rom, options, t0):
                                   curl_fraction=args.curl_fraction, radius=args.radius,
                                   center_offset=args.center_offset, model=model)
     sc, _ = synthesize_scheduled(model, Zs, dt=args.dt, z_max=robot.max_pressures, basis=rom.basis, r=rom.r,
-                                 verbose=not args.json, **options)
+                                 verbose=not args.json, damping=args.schedule_damping, **options)
     sc.save(args.out)
     info = {"out": str(args.out), "schedule_points": sc.n_points, "points": sc.point_info,
             "m": int(sc.L.shape[0]), "seconds": time.perf_counter() - t0}

@@ -308,12 +308,17 @@ def _local_inverse_statics(model, target, z, z_max, u0, alpha, beta, *, iters: i
 
 def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=None, dt: float = 0.01, z_max=None,
                          basis=None, n_modes: int = 5, r: int = 10, power: float = 2.0, u_rest=None,
-                         verbose: bool = False, check_eigenvalues: bool = True, **options):
+                         verbose: bool = False, check_eigenvalues: bool = True, damping: str = "point",
+                         creep_rate: float = 20.0, **options):
     """The scheduled family: at each row of ``pressures`` (N, m) Pa, the equilibrium, its linearization (eq. 9),
     a Galerkin ROM (``basis`` (n, k) common to all points, else the point's ``n_modes`` lowest modes), the
     certified controller (:func:`~softjax.control.design.synthesize`) and, with ``check_eigenvalues``, the frozen
     full-order loop's rightmost eigenvalue; ``options`` go to :func:`~softjax.control.design.synthesize` (the
-    same for every point). Returns (ScheduledController, list of linearizations)."""
+    same for every point). ``damping``: ``"point"`` — Rayleigh D_i = alpha M + beta K(q_i) at each point (eq. 9
+    applied there); ``"plant"`` — the nonlinear plant's own D = alpha M + beta K(q_rest) at every point (the exact
+    linearization of eq. 1 with its constant Rayleigh matrix), and each point's basis gains the slow overdamped
+    vectors K_i phi = lam D phi with lam < ``creep_rate`` (1/s): under pressure a ballooning mode softens but keeps
+    its rest damping and creeps (docs/mismatch.md). Returns (ScheduledController, list of linearizations)."""
     from ..equilibrium import solve_equilibrium
     from ..linearize import linearize
     from ..modes import lowest_modes
@@ -323,6 +328,9 @@ def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=No
     from .design import synthesize
 
     t_all = time.perf_counter()
+    if damping not in ("point", "plant"):
+        raise ControlError(f"unknown damping {damping!r} (point, plant)")
+    D_plant = None
     Zs = np.atleast_2d(np.asarray(pressures, dtype=np.float64))
     if Zs.shape[1] != model.m:
         raise ControlError(f"scheduling pressures have {Zs.shape[1]} columns, the robot has {model.m} cavities")
@@ -342,13 +350,31 @@ def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=No
             _, V = lowest_modes(lin.K, lin.M, n_modes)
         else:
             V = basis
-        rom = reduce_linearization(lin, V, r)
+        r_i, n_creep = r, 0
+        if damping == "plant":
+            import dataclasses as _dc
+
+            import scipy.sparse.linalg as spla
+
+            if D_plant is None:  # the plant's (NonlinearSimulator's) D: Rayleigh on the rest stiffness at z = 0
+                mat = material if material is not None else model.robot.material
+                ur = (u_rest if u_rest is not None else
+                      solve_equilibrium(model, material, np.zeros(model.m), u0=eq.u).u)
+                D_plant = (lin.alpha * lin.M + lin.beta * model.stiffness(ur, mat, np.zeros(model.m))).tocsr()
+            lin = _dc.replace(lin, D=D_plant)
+            lam, W = spla.eigsh(lin.K.tocsc(), k=4, M=D_plant.tocsc(), sigma=0, which="LM")
+            slow = W[:, lam < creep_rate]
+            if slow.shape[1]:
+                V = np.hstack([V, slow])
+                n_creep = slow.shape[1]
+                r_i = r + 2 * n_creep
+        rom = reduce_linearization(lin, V, r_i)
         ctrl = synthesize(lin, rom, dt=dt, z_max=zmax, verbose=verbose, **options)
         row = list(lin.marker_names).index(tip_marker(lin.marker_names))
         tip = np.asarray(lin.markers_q0).reshape(-1, 3)[row]
         entry = {"tip_m": tip.tolist(), "pressure_max_pa": float(z.max()),
                  "certified_rate": float(ctrl.info["certified_rate"]),
-                 "certificate_margin": float(ctrl.info["certificate_margin"])}
+                 "certificate_margin": float(ctrl.info["certificate_margin"]), "creep_vectors": n_creep}
         if check_eigenvalues:
             ev = closed_loop_rightmost(lin, rom, ctrl.L, k=12)
             entry["full_order_rightmost"] = float(np.max(ev.real))
