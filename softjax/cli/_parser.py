@@ -129,9 +129,9 @@ def _add_reduction_and_control_commands(sub) -> None:
     s.add_argument("--radius", type=float, default=None, help="with --schedule-points: the circle's radius, m")
     s.add_argument("--center-offset", type=float, default=None,
                    help="with --schedule-points: the circle centre's distance from the rest tip, m")
-    s.add_argument("--schedule-damping", default="point", choices=["point", "plant"],
-                   help="scheduled points' damping: Rayleigh on each point's stiffness (point) or the nonlinear "
-                        "plant's constant D with its creep vectors in each ROM (plant)")
+    s.add_argument("--schedule-damping", default="plant", choices=["point", "plant"],
+                   help="scheduled points' damping: the nonlinear plant's constant D with its creep vectors in each "
+                        "ROM (plant, default) or Rayleigh on each point's stiffness (point)")
     s.add_argument("--json", action="store_true")
     s.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_synthesize)

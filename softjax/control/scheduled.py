@@ -308,17 +308,18 @@ def _local_inverse_statics(model, target, z, z_max, u0, alpha, beta, *, iters: i
 
 def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=None, dt: float = 0.01, z_max=None,
                          basis=None, n_modes: int = 5, r: int = 10, power: float = 2.0, u_rest=None,
-                         verbose: bool = False, check_eigenvalues: bool = True, damping: str = "point",
+                         verbose: bool = False, check_eigenvalues: bool = True, damping: str = "plant",
                          creep_rate: float = 20.0, **options):
     """The scheduled family: at each row of ``pressures`` (N, m) Pa, the equilibrium, its linearization (eq. 9),
     a Galerkin ROM (``basis`` (n, k) common to all points, else the point's ``n_modes`` lowest modes), the
     certified controller (:func:`~softjax.control.design.synthesize`) and, with ``check_eigenvalues``, the frozen
     full-order loop's rightmost eigenvalue; ``options`` go to :func:`~softjax.control.design.synthesize` (the
-    same for every point). ``damping``: ``"point"`` — Rayleigh D_i = alpha M + beta K(q_i) at each point (eq. 9
-    applied there); ``"plant"`` — the nonlinear plant's own D = alpha M + beta K(q_rest) at every point (the exact
-    linearization of eq. 1 with its constant Rayleigh matrix), and each point's basis gains the slow overdamped
-    vectors K_i phi = lam D phi with lam < ``creep_rate`` (1/s): under pressure a ballooning mode softens but keeps
-    its rest damping and creeps (docs/mismatch.md). Returns (ScheduledController, list of linearizations)."""
+    same for every point). ``damping``: ``"plant"`` (default) — the nonlinear plant's own D = alpha M + beta
+    K(q_rest) at every point (the exact linearization of eq. 1 with its constant Rayleigh matrix), and each point's
+    basis gains the slow overdamped vectors K_i phi = lam D phi with lam < ``creep_rate`` (1/s): under pressure a
+    ballooning mode softens but keeps its rest damping and creeps (docs/mismatch.md); ``"point"`` — Rayleigh
+    D_i = alpha M + beta K(q_i) at each point (eq. 9 applied there; no creep in the models). Returns
+    (ScheduledController, list of linearizations)."""
     from ..equilibrium import solve_equilibrium
     from ..linearize import linearize
     from ..modes import lowest_modes

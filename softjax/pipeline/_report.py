@@ -303,8 +303,11 @@ def _scheduled(m) -> list:
         "## Gain-scheduled control across the workspace (the paper's future work)", "",
         f"{sc['n_points']} scheduling points — rest, the way to the curled pose and points of the circle task (tips "
         + ", ".join(f"{100 * r:.1f}" for r in reach) + " cm from the rest tip, horizontally) — each with its own "
-        "linearization (eq. 9), ROM on its 5 lowest modes, certified gain and observer (eqs. 17-20); frozen "
-        "full-order rightmost eigenvalues " + ", ".join(f"{p['full_order_rightmost']:.2f}" for p in pts)
+        "linearization (eq. 9), ROM on its 5 lowest modes"
+        + (" plus its slow overdamped (creep) vectors (" + ", ".join(str(p.get("creep_vectors", 0)) for p in pts)
+           + "; the linearizations keep the plant's constant Rayleigh D, docs/mismatch.md)"
+           if any(p.get("creep_vectors") for p in pts) else "")
+        + ", certified gain and observer (eqs. 17-20); frozen full-order rightmost eigenvalues " + ", ".join(f"{p['full_order_rightmost']:.2f}" for p in pts)
         + f" 1/s; synthesis {sc['seconds']:.0f} s. Every point's observer runs on the same measurements; the "
         "pressures are the blend of the points' control laws with inverse-distance weights of the measured tip "
         "(bumpless by construction); the circle's feedforward is the same blend of the points' "
