@@ -29,10 +29,13 @@ def main():
     ap.add_argument("--mesh", default="paper")
     ap.add_argument("--points", type=int, default=11)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--controllers", default="single,scheduled", help="which to run: single, scheduled or both")
+    ap.add_argument("--schedule-damping", default="plant", choices=("plant", "point"))
     a = ap.parse_args()
     out = Path(a.out or f"docs/control_arm_{a.mesh}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     res = json.loads(out.read_text()) if out.exists() else {"mesh": a.mesh, "points": a.points, "runs": {}}
+    res["schedule_damping"] = a.schedule_damping
     S = experiment_settings(a.mesh)
     robot = sj.load_robot(shipped_robot_path(a.mesh))
     model = sj.FEModel.from_robot(robot)
@@ -50,13 +53,15 @@ def main():
                               u_rest=eq.u)
     res["points_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    sched, _ = synthesize_scheduled(model, Zs, z_max=zmax, u_rest=eq.u, verbose=True)
+    sched, _ = synthesize_scheduled(model, Zs, z_max=zmax, u_rest=eq.u, verbose=True, damping=a.schedule_damping)
     res["scheduled_synthesis_s"] = time.perf_counter() - t
     res["scheduled_points"] = sched.point_info
     print(f"arm_{a.mesh}: {lin.n} free DOFs; single controller {res['single_synthesis_s']:.0f} s, points "
           f"{res['points_s']:.0f} s, family {res['scheduled_synthesis_s']:.0f} s", flush=True)
     open_loops = {}
     for label, ctrl in (("single", single), ("scheduled", sched)):
+        if label not in a.controllers.split(","):
+            continue
         for task in X.TASKS:
             key = f"{label}_{task}"
             if key in res["runs"]:
