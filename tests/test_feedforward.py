@@ -139,6 +139,8 @@ def test_bad_feedforward_inputs(arm_ctrl, arm_robot):
         inverse_dynamics(rom, t, np.zeros((3, 2)), z_max=arm_robot.max_pressures, rows=rows)
     with pytest.raises(ControlError, match="shape"):
         inverse_dynamics(rom, np.arange(3) * 0.1, np.zeros((4, 2)), z_max=arm_robot.max_pressures, rows=rows)
+    with pytest.raises(ControlError, match="reg"):
+        inverse_dynamics(rom, np.arange(2) * 0.1, np.zeros((2, 2)), z_max=arm_robot.max_pressures, rows=rows, reg=0)
     with pytest.raises(ControlError, match="non-finite"):
         inverse_dynamics(rom, np.arange(2) * 0.1, np.full((2, 2), np.nan), z_max=arm_robot.max_pressures, rows=rows)
     from softjax import experiments as X

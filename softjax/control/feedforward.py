@@ -71,7 +71,10 @@ def inverse_dynamics(rom, times, targets, *, z_max, rows, static_gain=None, reg:
     Y (T, p) the model's predicted marker positions, X (T, r) its reduced states, seconds."""
     import cvxpy as cp
     import scipy.sparse as sp
+
     t0 = time.perf_counter()
+    if not (reg >= 0 and smooth >= 0 and reg + smooth > 0):
+        raise ControlError(f"inverse dynamics: reg ({reg}) and smooth ({smooth}) must be >= 0, not both 0")
     times = np.asarray(times, dtype=np.float64)
     targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
     rows = np.asarray(rows, dtype=int).reshape(-1)
@@ -86,6 +89,8 @@ def inverse_dynamics(rom, times, targets, *, z_max, rows, static_gain=None, reg:
     if not np.all(np.isfinite(targets)):
         raise ControlError("inverse dynamics: non-finite targets")
     zm = np.broadcast_to(np.asarray(z_max, dtype=np.float64), (m,))
+    if not np.all(zm > 0):
+        raise ControlError("inverse dynamics: max_pressure must be > 0 for every cavity")
     Ad, B0, B1, C, D, S = feedforward_model(rom, h, static_gain)
     z0, y0 = np.asarray(rom.z0, dtype=np.float64), np.asarray(rom.y0, dtype=np.float64).reshape(-1)
     Psi = _lifted(Ad, B0, B1, C[rows], D[rows], S, T)
