@@ -50,7 +50,7 @@ def main():
                                    "feedforward": a.feedforward, "corners": entries}, indent=1))
 
     entries = X.mismatch_study(lin, ctrl, model, corners=corners, noise=a.noise, material=robot.material, done=done,
-                               on_result=save, **kw)
+                               on_result=save, task_options=kw)
     save(entries)
     for e in entries:
         row = [f"E x{e['E_factor']:.1f}, damping x{e['damping_factor']:.1f}:"]

@@ -296,10 +296,8 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         if plant == "linear":
             d = sim.equilibrium(z)
             return (np.asarray(lin.markers_q0) + lin.C[:, lin.n:] @ d).reshape(-1, 3), {"d0": d}
-        if of == "model" and mismatch:
-            eq = solve_equilibrium(model, material, z, np.asarray(sim.g), u0=sim.reference_u)
-        else:
-            eq = solve_equilibrium(model, sim.material, z, np.asarray(sim.g), u0=sim.reference_u)
+        mat = material if (of == "model" and mismatch) else sim.material
+        eq = solve_equilibrium(model, mat, z, np.asarray(sim.g), u0=sim.reference_u)
         return np.asarray(model.marker_positions(eq.u)), {"u0": eq.u}
 
     if task in ("to-rest", "to-curled"):
@@ -449,10 +447,10 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
 
 
 def mismatch_study(lin, ctrl, model, *, corners, noise: float = 2e-4, material=None, tasks=TASKS, done=None,
-                   on_result=None, **experiment_kw) -> list:
+                   on_result=None, task_options: dict | None = None) -> list:
     """Robustness (issue 17): every task on the nonlinear plant whose Young's modulus and Rayleigh damping are
     ``corners`` [(f_E, f_damping), ...] times the controller's model, with ``noise`` (m) marker noise seen by the
-    controller (:func:`run_experiment` with ``plant_mismatch``). ``done``: results of an earlier call (a list of
+    controller (:func:`run_experiment` with ``plant_mismatch``; ``task_options``: {task: its keywords}). ``done``: results of an earlier call (a list of
     entries as returned) skipped here; ``on_result(entries)`` after each task (checkpoint). Returns one entry per
     corner: {"E_factor", "damping_factor", "noise_m", <task>: metrics, "better_than_open_loop": {task: bool}} —
     better = closed-loop ITAE and (circle) max error below the open loop's. A task the plant cannot do (no
@@ -469,7 +467,7 @@ def mismatch_study(lin, ctrl, model, *, corners, noise: float = 2e-4, material=N
                 continue
             try:
                 r = run_experiment(lin, ctrl, task, "nonlinear", model=model, material=material, noise=noise,
-                                   plant_mismatch={"E": fE, "damping": fd}, **experiment_kw.get(task, {}))
+                                   plant_mismatch={"E": fE, "damping": fd}, **(task_options or {}).get(task, {}))
             except SoftjaxError as err:  # e.g. a softer plant has no equilibrium at these pressures
                 e[key] = {"error": str(err).splitlines()[0]}
                 e["better_than_open_loop"][key] = False

@@ -171,3 +171,16 @@ def test_experiment_cli_dynamic_feedforward(arm_ctrl, tmp_path, capsys):
     assert res["feedforward"] == "dynamic" and res["feedforward_seconds"] > 0
     assert res["open_loop"]["max_error_m"] < 0.1 * 0.003  # the linear plant is the model: the feedforward tracks
     assert "plant_mismatch" not in res
+
+
+def test_mismatch_study_resumes_without_rerunning(arm_ctrl, arm_model):
+    """A corner whose tasks are all in ``done`` is returned as is (the checkpoint/resume path): no run."""
+    from softjax import experiments as X
+
+    lin, rom, ctrl = arm_ctrl
+    done = [{"E_factor": 1.2, "damping_factor": 0.8, "noise_m": 2e-4, "to_rest": {"x": 1}, "to_curled": {"x": 2},
+             "circle": {"error": "no equilibrium"}, "better_than_open_loop": {"to_rest": True, "to_curled": False,
+                                                                               "circle": False}}]
+    out = X.mismatch_study(lin, ctrl, arm_model, corners=[(1.2, 0.8)], done=done,
+                           on_result=lambda e: pytest.fail("nothing should run"))
+    assert out == done and out[0] is not done[0]

@@ -320,6 +320,8 @@ def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=No
     ballooning mode softens but keeps its rest damping and creeps (docs/mismatch.md); ``"point"`` — Rayleigh
     D_i = alpha M + beta K(q_i) at each point (eq. 9 applied there; no creep in the models). Returns
     (ScheduledController, list of linearizations)."""
+    import scipy.sparse.linalg as spla
+
     from ..equilibrium import solve_equilibrium
     from ..linearize import linearize
     from ..modes import lowest_modes
@@ -353,16 +355,12 @@ def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=No
             V = basis
         r_i, n_creep = r, 0
         if damping == "plant":
-            import dataclasses as _dc
-
-            import scipy.sparse.linalg as spla
-
             if D_plant is None:  # the plant's (NonlinearSimulator's) D: Rayleigh on the rest stiffness at z = 0
                 mat = material if material is not None else model.robot.material
                 ur = (u_rest if u_rest is not None else
                       solve_equilibrium(model, material, np.zeros(model.m), u0=eq.u).u)
                 D_plant = (lin.alpha * lin.M + lin.beta * model.stiffness(ur, mat, np.zeros(model.m))).tocsr()
-            lin = _dc.replace(lin, D=D_plant)
+            lin = dataclasses.replace(lin, D=D_plant)
             lam, W = spla.eigsh(lin.K.tocsc(), k=4, M=D_plant.tocsc(), sigma=0, which="LM")
             slow = W[:, lam < creep_rate]
             if slow.shape[1]:

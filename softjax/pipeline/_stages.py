@@ -267,7 +267,7 @@ def run_mismatch(run: ReproduceRun, lin, ctrl) -> dict:
             "pose_duration", "circle_period", "circle_periods", "circle_radius", "circle_center_offset",
             "mismatch_curl_fraction", "circle_feedforward")}}
         entries += run.cache.run(f"mismatch_E{fE:g}_d{fd:g}", settings, lambda c=(fE, fd): X.mismatch_study(
-            lin, ctrl, run.model, corners=[c], noise=S["mismatch_noise"], material=run.material, **kw),
+            lin, ctrl, run.model, corners=[c], noise=S["mismatch_noise"], material=run.material, task_options=kw),
             deps=("scheduled_synthesis",))
     return {"controller": "scheduled", "noise_m": S["mismatch_noise"], "curl_fraction": S["mismatch_curl_fraction"],
             "corners": entries,
