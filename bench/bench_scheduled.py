@@ -62,10 +62,11 @@ def main():
     t = time.perf_counter()
     Zs = scheduling_pressures(lin, a.points, z_max=robot.max_pressures, curl_fraction=S["curl_fraction"],
                               radius=S["circle_radius"], center_offset=S["circle_center_offset"],
-                              n_path=S["schedule_path_points"], model=model, u_rest=eq.u)
+                              n_path=S["schedule_path_points"], model=model, u_rest=eq.u, return_states=True)
+    Zs, starts = Zs
     res["points_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    sc, _ = synthesize_scheduled(model, Zs, z_max=robot.max_pressures, u_rest=eq.u)
+    sc, _ = synthesize_scheduled(model, Zs, z_max=robot.max_pressures, u_rest=eq.u, starts=starts)
     res["synthesis_s"] = time.perf_counter() - t
     res["per_point"] = sc.point_info
     print(f"arm_{a.mesh} ({lin.n} free DOFs): {a.points} points chosen in {res['points_s']:.1f} s, family "

@@ -50,10 +50,12 @@ def main():
     t = time.perf_counter()
     Zs = scheduling_pressures(lin, a.points, z_max=zmax, curl_fraction=S["curl_fraction"], radius=S["circle_radius"],
                               center_offset=S["circle_center_offset"], n_path=S["schedule_path_points"], model=model,
-                              u_rest=eq.u)
+                              u_rest=eq.u, return_states=True)
+    Zs, starts = Zs
     res["points_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    sched, _ = synthesize_scheduled(model, Zs, z_max=zmax, u_rest=eq.u, verbose=True, damping=a.schedule_damping)
+    sched, _ = synthesize_scheduled(model, Zs, z_max=zmax, u_rest=eq.u, verbose=True, damping=a.schedule_damping,
+                                    starts=starts)
     res["scheduled_synthesis_s"] = time.perf_counter() - t
     res["scheduled_points"] = sched.point_info
     print(f"arm_{a.mesh}: {lin.n} free DOFs; single controller {res['single_synthesis_s']:.0f} s, points "

@@ -56,10 +56,11 @@ class Linearization:
     def n(self) -> int:
         return self.M.shape[0]
 
-    def static_gain(self) -> np.ndarray:
-        """Marker displacement per pressure (p x m, m/Pa): C_d K^-1 H^T (one K factorization, then cached)."""
+    def static_gain(self, factor=None) -> np.ndarray:
+        """Marker displacement per pressure (p x m, m/Pa): C_d K^-1 H^T (one K factorization, or ``factor``, a
+        factorization of K at hand; then cached)."""
         if self._static_gain is None:
-            Kf = SparseSolver("auto").factorize(self.K.tocsc())
+            Kf = factor if factor is not None else SparseSolver("auto").factorize(self.K.tocsc())
             X = Kf.solve(self.H.T.toarray())
             self._static_gain = np.asarray(self.C[:, self.n:] @ X)
         return self._static_gain

@@ -12,10 +12,12 @@ from .linalg import as_solver
 __all__ = ["lowest_modes", "modal_damping_ratios"]
 
 
-def lowest_modes(K: sp.spmatrix, M: sp.spmatrix, k: int = 6, *, sigma: float = 0.0, solver: str = "auto"):
+def lowest_modes(K: sp.spmatrix, M: sp.spmatrix, k: int = 6, *, sigma: float = 0.0, solver: str = "auto",
+                 factor=None):
     """(frequencies_hz (k,), shapes (n, k) M-orthonormal), ascending.
 
-    Shift-invert around ``sigma`` (rad^2/s^2): eigsh with OPinv = (K - sigma M)^-1 factorized once.
+    Shift-invert around ``sigma`` (rad^2/s^2): eigsh with OPinv = (K - sigma M)^-1 factorized once; ``factor``: a
+    factorization of K - sigma M already at hand (``solver.factorize``), reused instead of a new one.
     """
     n = K.shape[0]
     if k < 1 or k >= n:
@@ -26,8 +28,7 @@ def lowest_modes(K: sp.spmatrix, M: sp.spmatrix, k: int = 6, *, sigma: float = 0
         w, v = sla.eigh(K.toarray(), M.toarray())
         w, v = w[:k], v[:, :k]
     else:
-        A = (K - sigma * M).tocsc()
-        f = as_solver(solver).factorize(A)
+        f = factor if factor is not None else as_solver(solver).factorize((K - sigma * M).tocsc())
         w, v = spla.eigsh(K, k=k, M=M, sigma=sigma, which="LM", OPinv=f.as_operator(), tol=1e-10)
         order = np.argsort(w)
         w, v = w[order], v[:, order]

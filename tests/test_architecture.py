@@ -117,6 +117,26 @@ def test_solver_strategy_passed_as_object(arm_model):
     np.testing.assert_allclose(X, np.stack([x2, 2 * x2]), rtol=1e-6, atol=1e-9 * np.abs(x2).max())
 
 
+def test_sparse_solver_keeps_one_symbolic_analysis_per_pattern():
+    """One SparseSolver through matrices of several sparsity patterns (the scheduled family's K, P_e, R, ...): each
+    pattern is analysed once and every solve is right, also for two patterns of the same shape and nnz."""
+    import scipy.sparse as sp
+
+    if not sj.linalg.HAVE_CHOLMOD:
+        pytest.skip("CHOLMOD not installed")
+    n = 60
+    lap = sp.diags([-np.ones(n - 1), 4 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1], format="csc")
+    far = lap + sp.csc_matrix(([-1.0, -1.0], ([0, n - 1], [n - 1, 0])), shape=(n, n))  # periodic: other pattern
+    near = lap + sp.csc_matrix(([-1.0, -1.0], ([0, 2], [2, 0])), shape=(n, n))  # same shape and nnz as far
+    assert far.nnz == near.nnz
+    s = sj.SparseSolver(max_patterns=2)
+    b = np.arange(1.0, n + 1)
+    for A in (lap, far, near, far, lap):
+        x = s.factorize(A, positive_definite=True).solve(b)
+        np.testing.assert_allclose(A @ x, b, rtol=1e-12, atol=1e-12)
+    assert len(s._symbolic) == 2  # the last two patterns (lap, far); near was evicted
+
+
 def test_snapshots_imported_after_jax_use_the_devices_asked_for(tmp_path):
     """Two CPU devices requested in the environment (XLA_FLAGS + PJRT_NPROC, as documented), JAX used first, then
     softjax.snapshots imported: the job runs on both devices."""

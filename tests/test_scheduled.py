@@ -25,6 +25,24 @@ def family(arm_robot, arm_model, arm_gravity, arm_ctrl):
     return sc, lins, Zs
 
 
+def test_factor_reuse_gives_the_same_modes_and_static_gain(family):
+    """synthesize_scheduled factorizes each point's K once (modes, creep vectors, static gain, frozen-loop check):
+    the results equal those of fresh factorizations."""
+    import scipy.sparse.linalg as spla
+
+    from softjax.linalg import SparseSolver
+
+    sc, lins, _ = family
+    lin = lins[1]
+    Kf = SparseSolver().factorize(lin.K.tocsc())
+    f0, V0 = sj.lowest_modes(lin.K, lin.M, 5)
+    f1, V1 = sj.lowest_modes(lin.K, lin.M, 5, factor=Kf)
+    np.testing.assert_allclose(f1, f0, rtol=1e-10)
+    np.testing.assert_allclose(np.abs(V1.T @ lin.M @ V0), np.eye(5), atol=1e-6)
+    G = np.asarray(lin.C[:, lin.n:] @ spla.spsolve(lin.K.tocsc(), lin.H.T.toarray()))
+    np.testing.assert_allclose(sc.gains[1], G, rtol=1e-8, atol=1e-12 * abs(G).max())
+
+
 def test_each_point_certified_and_checked_independently(family):
     sc, lins, Zs = family
     assert np.linalg.norm(sc.tips[1] - sc.tips[0]) > 0.02  # the points are centimetres apart

@@ -105,14 +105,15 @@ def _synthesize_scheduled(args, robot, model, lin, rom, options, t0):
     """``synthesize --schedule-points N`` / ``--schedule-pressures CSV``: the scheduled family on the ROM's basis."""
     from ..control.scheduled import scheduling_pressures, synthesize_scheduled
 
+    starts = None
     if args.schedule_pressures is not None:
         Zs = _schedule_pressures_csv(args.schedule_pressures, list(lin.actuator_names))
     else:
-        Zs = scheduling_pressures(lin, args.schedule_points, z_max=robot.max_pressures,
-                                  curl_fraction=args.curl_fraction, radius=args.radius,
-                                  center_offset=args.center_offset, model=model)
+        Zs, starts = scheduling_pressures(lin, args.schedule_points, z_max=robot.max_pressures,
+                                          curl_fraction=args.curl_fraction, radius=args.radius,
+                                          center_offset=args.center_offset, model=model, return_states=True)
     sc, _ = synthesize_scheduled(model, Zs, dt=args.dt, z_max=robot.max_pressures, basis=rom.basis, r=rom.r,
-                                 verbose=not args.json, damping=args.schedule_damping, **options)
+                                 verbose=not args.json, damping=args.schedule_damping, starts=starts, **options)
     sc.save(args.out)
     info = {"out": str(args.out), "schedule_points": sc.n_points, "points": sc.point_info,
             "m": int(sc.L.shape[0]), "seconds": time.perf_counter() - t0}

@@ -12,17 +12,17 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..linalg import SparseSolver
+from ..linalg import as_solver
 from .controller import Controller
 
 __all__ = ["closed_loop_rightmost", "sampled_closed_loop_eigenvalues"]
 
 
 # --------------------------------------------------------------------------------------------- verification
-def _a_inverse(lin, solver="auto"):
+def _a_inverse(lin, solver="auto", K_factor=None):
     """A^-1 (x) for A of eq. 9: A [v; d] = [f1; f2] <=> v = f2, d = -K^-1 (M f1 + D f2)."""
     n = lin.n
-    Kf = SparseSolver(solver).factorize(lin.K.tocsc())
+    Kf = K_factor if K_factor is not None else as_solver(solver).factorize(lin.K.tocsc())
     M, D = lin.M.tocsr(), lin.D.tocsr()
 
     def ainv(f):
@@ -33,21 +33,21 @@ def _a_inverse(lin, solver="auto"):
     return ainv
 
 
-def _plant_static(lin, solver="auto"):
+def _plant_static(lin, solver="auto", K_factor=None):
     """(A^-1 as a function, B dense (2n x m), A^-1 B) for A, B of eq. 9: one K and one M factorization."""
     n = lin.n
     Ht = lin.H.T.toarray() if sp.issparse(lin.H) else np.asarray(lin.H).T
-    ainv = _a_inverse(lin, solver)
-    Mf = SparseSolver(solver).factorize(lin.M.tocsc())
+    ainv = _a_inverse(lin, solver, K_factor)
+    Mf = as_solver(solver).factorize(lin.M.tocsc())
     B = np.vstack([Mf.solve(Ht), np.zeros((n, Ht.shape[1]))])
     AiB = np.column_stack([ainv(B[:, j]) for j in range(B.shape[1])])
     return ainv, B, AiB
 
 
-def closed_loop_rightmost(lin, rom, L, *, k: int = 20, solver: str = "auto") -> np.ndarray:
+def closed_loop_rightmost(lin, rom, L, *, k: int = 20, solver: str = "auto", K_factor=None) -> np.ndarray:
     """Eigenvalues of the full-order state-feedback loop A - B L Phi^T closest to 0 (= the rightmost for
-    Rayleigh-damped structures): shift-invert Arnoldi with the Woodbury identity (only K is factorized).
-    Dense for 2n <= 1200."""
+    Rayleigh-damped structures): shift-invert Arnoldi with the Woodbury identity (only K is factorized;
+    ``K_factor``: a factorization of lin.K to reuse). Dense for 2n <= 1200."""
     n = lin.n
     Phi_W = rom.test_basis
     kk = Phi_W.shape[1]
@@ -57,7 +57,7 @@ def closed_loop_rightmost(lin, rom, L, *, k: int = 20, solver: str = "auto") -> 
         Phi[:n, :kk] = Phi_W
         Phi[n:, kk:] = Phi_W
         return np.linalg.eigvals(A - B @ L @ Phi.T)
-    ainv, B, AiB = _plant_static(lin, solver)
+    ainv, B, AiB = _plant_static(lin, solver, K_factor)
 
     def phit(x):
         return np.concatenate([Phi_W.T @ x[:n], Phi_W.T @ x[n:]])

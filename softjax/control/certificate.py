@@ -41,7 +41,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..linalg import SparseSolver
+from ..linalg import as_solver
 from .errors import ControlError, InfeasibleLMI
 from .lmi import solve_lmi
 
@@ -103,13 +103,12 @@ def _block_inverse(lin, e, solver="auto"):
     n = lin.n
     M, K, D = lin.M.tocsc(), lin.K.tocsc(), lin.D.tocsc()
     A11 = (2 * (1 + e) * D - 2 * e * M).tocsc()
-    s = SparseSolver(solver)
     try:
-        f1 = s.factorize(A11, positive_definite=True)
+        f1 = as_solver(solver).factorize(A11, positive_definite=True)
     except Exception:
         raise ControlError(f"(1+e) D - e M is not positive definite for e = {e:g}: the energy certificate needs "
                            f"e < {max_energy_coupling(lin):.4g} (alpha = {lin.alpha:g})") from None
-    f2 = SparseSolver(solver).factorize((2 * e * K).tocsc(), positive_definite=True)
+    f2 = as_solver(solver).factorize((2 * e * K).tocsc(), positive_definite=True)
 
     def mv(x):
         x = np.asarray(x).reshape(-1)
@@ -170,7 +169,7 @@ def _certificate_gram(lin, e: float, rate: float, U, solver: str = "auto"):
     P, Q0 = energy_matrices(lin, e)
     R = (-Q0 - 2 * rate * P).tocsc()
     try:
-        f = SparseSolver(solver).factorize(R, positive_definite=True)
+        f = as_solver(solver).factorize(R, positive_definite=True)
     except Exception:
         raise InfeasibleLMI(f"certificate: -Q0 - 2 g P_e is not positive definite for g = {rate:g} 1/s: the "
                             "requested certified decay rate is not below the open-loop bound") from None
@@ -298,13 +297,32 @@ def extended_certificate(lin, rom, e: float, rate: float, *, solver: str = "auto
     w, V = np.linalg.eigh(0.5 * (St + St.T))
     keep = w > 1e-12 * w[-1]  # U' may be rank deficient (e.g. Xi lies in range(Phi) for a modal basis)
     Vp, wp = V[:, keep], w[keep]
-    fp = SparseSolver(solver).factorize(P.tocsc(), positive_definite=True)
     m, r = G.shape[1], Phi.shape[1]
     sp_ = s[m:m + r]
-    Gp = Phi.T @ fp.solve(Phi)
+    Gp = Phi.T @ _energy_solve(lin, e, solver)(Phi)
     Gp = 0.5 * (Gp + Gp.T) / np.outer(sp_, sp_)
     Pr = np.linalg.inv(Gp)
     return ExtendedCertificate(Vp, wp, s, 0.5 * (Pr + Pr.T), m, r, float(rate), float(e), time.perf_counter() - t0)
+
+
+def _energy_solve(lin, e: float, solver="auto"):
+    """X -> P_e^-1 X (X: (2n,) or (2n, k)) by block elimination on n x n factors: with a = 1+e,
+    P_e = [[a M, e M], [e M, C]], C = (1+e) K + e D, the Schur complement S = C - (e^2/a) M gives
+    y2 = S^-1 (f2 - (e/a) f1), y1 = M^-1 f1 / a - (e/a) y2 (two n x n factorizations instead of one 2n x 2n,
+    ~2x faster on arm_paper). Raises NotPositiveDefinite where P_e is not positive definite."""
+    n, a = lin.n, 1.0 + e
+    M = lin.M.tocsc()
+    Sm = ((1 + e) * lin.K + e * lin.D - (e * e / a) * M).tocsc()
+    fs = as_solver(solver).factorize(Sm, positive_definite=True)
+    fm = as_solver(solver).factorize(M, positive_definite=True)
+
+    def solve(X):
+        X = np.asarray(X, dtype=np.float64)
+        f1, f2 = X[:n], X[n:]
+        y2 = fs.solve(f2 - (e / a) * f1)
+        return np.concatenate([fm.solve(f1) / a - (e / a) * y2, y2], axis=0)
+
+    return solve
 
 
 def _extended_lmi(cert: ExtendedCertificate, rom, L, Pd):

@@ -250,13 +250,15 @@ class ScheduledController(SampledFeedback):
 
 
 def scheduling_pressures(lin, n_points: int, *, z_max, curl_fraction: float = 1.0, radius: float | None = None,
-                         center_offset: float | None = None, n_path: int = 2, model=None, u_rest=None):
+                         center_offset: float | None = None, n_path: int = 2, model=None, u_rest=None,
+                         return_states: bool = False):
     """Default scheduling points for the paper's tasks (pressures, (N, m) Pa): rest, ``n_path`` points on the way
     to the curled pose (z = s z_curled, s = 1/n_path ... 1), and the rest on the circle task's path (the rest
     linearization's inverse statics of evenly spaced points of the circle of :func:`softjax.experiments.run_experiment`
     with the same ``radius`` / ``center_offset`` defaults; with ``model``, refined by Newton steps on the nonlinear
     equilibrium with the local linearization, so that the points lie on the circle). ``n_points`` = 1 is the single
-    rest point."""
+    rest point. ``return_states``: also return the equilibrium displacements found on the way, one per row (``None``
+    where none was solved) — :func:`synthesize_scheduled`'s ``starts``."""
     from .. import experiments as X
 
     m = lin.H.shape[0]
@@ -264,10 +266,12 @@ def scheduling_pressures(lin, n_points: int, *, z_max, curl_fraction: float = 1.
     if n_points < 1:
         raise ControlError(f"--schedule-points must be >= 1, got {n_points}")
     Z = [np.asarray(lin.z0, dtype=np.float64)]
+    states = [u_rest]
     zc = X.curled_pressures(lin, z_max=z_max, fraction=curl_fraction)
     for s in np.linspace(0, 1, n_path + 1)[1:]:
         if len(Z) < n_points:
             Z.append(s * zc)
+            states.append(None)
     n_c = n_points - len(Z)
     if n_c > 0:
         i = X._tip_index(lin)
@@ -278,18 +282,27 @@ def scheduling_pressures(lin, n_points: int, *, z_max, curl_fraction: float = 1.
         d = X.curl_direction(lin, z_max=z_max)
         c = tip0 + center_offset * np.array([d[0], d[1], 0.0])
         phi0 = np.arctan2(-d[1], -d[0])
+        u, corr = u_rest, None
         for ph in phi0 + 2 * np.pi * (np.arange(n_c) + 0.5) / n_c:
             tgt = c + radius * np.array([np.cos(ph), np.sin(ph), 0.0])
-            z, _, _ = X.inverse_statics(lin, tgt, z_max=z_max, axes=(0, 1))
+            z_lin, _, _ = X.inverse_statics(lin, tgt, z_max=z_max, axes=(0, 1))
+            z = z_lin
             if model is not None:
-                z = _local_inverse_statics(model, tgt, z, z_max, u_rest, lin.alpha, lin.beta)
+                # continuation round the circle: start from the previous point's equilibrium and its correction
+                # of the rest linearization's inverse statics (the arm softens: that one overshoots)
+                if corr is not None:
+                    z = np.clip(z_lin + corr, 0.0, z_max)
+                z, u, solved = _local_inverse_statics(model, tgt, z, z_max, u, lin.alpha, lin.beta)
+                corr = z - z_lin
             Z.append(z)
-    return np.array(Z)
+            states.append(u if model is not None and solved else None)
+    return (np.array(Z), states) if return_states else np.array(Z)
 
 
 def _local_inverse_statics(model, target, z, z_max, u0, alpha, beta, *, iters: int = 5, tol: float = 1e-3):
     """Pressures putting the tip at ``target`` horizontally on the nonlinear equilibrium: Newton steps with the
-    static gain of the linearization at the current equilibrium (the rest one overshoots: the arm softens)."""
+    static gain of the linearization at the current equilibrium (the rest one overshoots: the arm softens). Returns
+    (pressures, the last equilibrium solved, whether that equilibrium is the one of the pressures returned)."""
     from .. import experiments as X
     from ..equilibrium import solve_equilibrium
     from ..linearize import linearize
@@ -301,15 +314,15 @@ def _local_inverse_statics(model, target, z, z_max, u0, alpha, beta, *, iters: i
         lin = linearize(model, u, z, alpha=alpha, beta=beta)
         tip = np.asarray(lin.markers_q0).reshape(-1, 3)[X._tip_index(lin)]
         if np.linalg.norm((tip - target)[:2]) <= tol:
-            break
+            return z, u, True
         z, _, _ = X.inverse_statics(lin, target, z_max=z_max, axes=(0, 1), z_init=z)
-    return z
+    return z, u, False
 
 
 def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=None, dt: float = 0.01, z_max=None,
                          basis=None, n_modes: int = 5, r: int = 10, power: float = 2.0, u_rest=None,
                          verbose: bool = False, check_eigenvalues: bool = True, damping: str = "plant",
-                         creep_rate: float = 20.0, **options):
+                         creep_rate: float = 20.0, starts=None, **options):
     """The scheduled family: at each row of ``pressures`` (N, m) Pa, the equilibrium, its linearization (eq. 9),
     a Galerkin ROM (``basis`` (n, k) common to all points, else the point's ``n_modes`` lowest modes), the
     certified controller (:func:`~softjax.control.design.synthesize`) and, with ``check_eigenvalues``, the frozen
@@ -318,16 +331,20 @@ def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=No
     K(q_rest) at every point (the exact linearization of eq. 1 with its constant Rayleigh matrix), and each point's
     basis gains the slow overdamped vectors K_i phi = lam D phi with lam < ``creep_rate`` (1/s): under pressure a
     ballooning mode softens but keeps its rest damping and creeps (docs/mismatch.md); ``"point"`` — Rayleigh
-    D_i = alpha M + beta K(q_i) at each point (eq. 9 applied there; no creep in the models). Returns
-    (ScheduledController, list of linearizations)."""
+    D_i = alpha M + beta K(q_i) at each point (eq. 9 applied there; no creep in the models). Each point's Newton
+    solve starts from ``starts[i]`` (a displacement guess, e.g. from ``scheduling_pressures(..., return_states=True)``)
+    where given, else from the equilibrium already solved nearest in pressure; one sparse solver (CHOLMOD symbolic
+    analyses reused) serves all points. Returns (ScheduledController, list of linearizations)."""
     import scipy.sparse.linalg as spla
 
     from ..equilibrium import solve_equilibrium
+    from ..linalg import as_solver
     from ..linearize import linearize
     from ..modes import lowest_modes
     from ..robot import tip_marker
     from ..rom import reduce_linearization
     from .analysis import closed_loop_rightmost
+    from .certificate import choose_energy_coupling
     from .design import synthesize
 
     t_all = time.perf_counter()
@@ -342,17 +359,31 @@ def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=No
     if np.any(Zs < 0) or np.any(Zs > zmax[None, :] * (1 + 1e-9)):
         raise ControlError("scheduling pressures outside [0, max_pressure]")
     points, lins, tips, gains, per = [], [], [], [], []
-    u = u_rest
+    # every point's Newton solve starts from the equilibrium already found nearest in pressure (continuation over
+    # the family: from rest, a circle point's full load takes load stepping, 40 s on arm_paper; from its neighbour a
+    # few Newton iterations)
+    solved = [] if u_rest is None else [(np.zeros(model.m), np.asarray(u_rest))]
+    if starts is not None and len(starts) != len(Zs):
+        raise ControlError(f"starts: {len(starts)} guesses for {len(Zs)} scheduling points")
+    solver = as_solver(options.pop("solver", "auto"))
+    options["solver"] = solver
     for i, z in enumerate(Zs):
         t0 = time.perf_counter()
-        eq = solve_equilibrium(model, material, z, u0=u)
-        if i == 0:
-            u = eq.u
-        lin = linearize(model, eq.u, z, material, alpha=alpha, beta=beta)
-        if basis is None:
-            _, V = lowest_modes(lin.K, lin.M, n_modes)
+        if starts is not None and starts[i] is not None:
+            u_start = np.asarray(starts[i], dtype=np.float64)
+        elif solved:
+            u_start = solved[int(np.argmin([np.linalg.norm(z - zs) for zs, _ in solved]))][1]
         else:
-            V = basis
+            u_start = None
+        eq = solve_equilibrium(model, material, z, u0=u_start)
+        solved.append((z, eq.u))
+        lin = linearize(model, eq.u, z, material, alpha=alpha, beta=beta)
+        Kf = solver.factorize(lin.K.tocsc())  # one factorization of K for the modes, the creep vectors, the check
+        f_hz, V8 = lowest_modes(lin.K, lin.M, max(n_modes, 8), factor=Kf)
+        V = V8[:, :n_modes] if basis is None else basis
+        e_opt = {}
+        if "e" not in options:  # the energy coupling from the same modes (synthesize would compute them again)
+            e_opt["e"], g_pred = choose_energy_coupling(lin, 2 * np.pi * f_hz)
         r_i, n_creep = r, 0
         if damping == "plant":
             if D_plant is None:  # the plant's (NonlinearSimulator's) D: Rayleigh on the rest stiffness at z = 0
@@ -361,21 +392,24 @@ def synthesize_scheduled(model, pressures, *, material=None, alpha=None, beta=No
                       solve_equilibrium(model, material, np.zeros(model.m), u0=eq.u).u)
                 D_plant = (lin.alpha * lin.M + lin.beta * model.stiffness(ur, mat, np.zeros(model.m))).tocsr()
             lin = dataclasses.replace(lin, D=D_plant)
-            lam, W = spla.eigsh(lin.K.tocsc(), k=4, M=D_plant.tocsc(), sigma=0, which="LM")
+            lam, W = spla.eigsh(lin.K.tocsc(), k=4, M=D_plant.tocsc(), sigma=0, which="LM", OPinv=Kf.as_operator())
             slow = W[:, lam < creep_rate]
             if slow.shape[1]:
                 V = np.hstack([V, slow])
                 n_creep = slow.shape[1]
                 r_i = r + 2 * n_creep
+        lin.static_gain(factor=Kf)  # cached for synthesize and the family's gains
         rom = reduce_linearization(lin, V, r_i)
-        ctrl = synthesize(lin, rom, dt=dt, z_max=zmax, verbose=verbose, **options)
+        ctrl = synthesize(lin, rom, dt=dt, z_max=zmax, verbose=verbose, **e_opt, **options)
+        if e_opt:
+            ctrl.info["rate_predicted"] = g_pred
         row = list(lin.marker_names).index(tip_marker(lin.marker_names))
         tip = np.asarray(lin.markers_q0).reshape(-1, 3)[row]
         entry = {"tip_m": tip.tolist(), "pressure_max_pa": float(z.max()),
                  "certified_rate": float(ctrl.info["certified_rate"]),
                  "certificate_margin": float(ctrl.info["certificate_margin"]), "creep_vectors": n_creep}
         if check_eigenvalues:
-            ev = closed_loop_rightmost(lin, rom, ctrl.L, k=12)
+            ev = closed_loop_rightmost(lin, rom, ctrl.L, k=12, K_factor=Kf, solver=solver)
             entry["full_order_rightmost"] = float(np.max(ev.real))
             if not entry["full_order_rightmost"] < 0:
                 raise ControlError(f"scheduling point {i}: frozen full-order loop unstable (rightmost eigenvalue "

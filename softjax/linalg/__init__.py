@@ -1,7 +1,7 @@
 """Sparse linear algebra on the host: one :class:`Solver` protocol, three implementations.
 
-* :class:`SparseSolver` ``("auto" | "cholmod" | "superlu")``: CHOLMOD LL^T through scikit-sparse (symbolic analysis
-  kept per pattern, LU fallback for matrices that are not positive definite), or SuperLU;
+* :class:`SparseSolver` ``("auto" | "cholmod" | "superlu")``: CHOLMOD LL^T through scikit-sparse (symbolic analyses
+  kept for the last 8 sparsity patterns, LU fallback for matrices that are not positive definite), or SuperLU;
 * :class:`NoGilSolver`: CHOLMOD through ctypes, whose solves release the GIL (host callbacks of several JAX
   devices run side by side) and solve row blocks in place;
 * :func:`superlu`: a one-off LU;

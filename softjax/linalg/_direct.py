@@ -124,14 +124,16 @@ def superlu(A: sp.spmatrix) -> Factorization:
 
 
 class SparseSolver:
-    """Factorizes matrices sharing one sparsity pattern; reuses CHOLMOD's symbolic analysis.
+    """Factorizes matrices, reusing CHOLMOD's symbolic analysis for every sparsity pattern it has seen (the last
+    ``max_patterns``; one solver passed through a computation that factorizes several matrices of a few patterns
+    again and again, e.g. the scheduled family's points, analyses each pattern once).
 
     ``method``: "auto" (CHOLMOD if installed, else SuperLU), "cholmod", or "superlu".
     ``positive_definite``: if True, LL^T failure raises :class:`NotPositiveDefinite` instead of
     falling back to LU (Newton uses this to detect indefinite tangents).
     """
 
-    def __init__(self, method: str = "auto"):
+    def __init__(self, method: str = "auto", *, max_patterns: int = 8):
         if method == "auto":
             method = "cholmod" if HAVE_CHOLMOD else "superlu"
         if method == "cholmod" and not HAVE_CHOLMOD:
@@ -142,24 +144,35 @@ class SparseSolver:
         if method not in ("cholmod", "superlu"):
             raise ValueError(f"unknown factorization method {method!r}")
         self.method = method
-        self._symbolic = None
-        self._pattern_key = None
+        self.max_patterns = int(max_patterns)
+        self._symbolic = {}  # pattern key -> CHOLMOD symbolic factor, oldest first
+
+    @staticmethod
+    def _pattern_key(A: sp.csc_matrix):
+        """The sparsity pattern (shape, indptr, indices), hashed: a symbolic factor is valid for exactly one."""
+        import zlib
+
+        return (A.shape, A.nnz, zlib.crc32(np.ascontiguousarray(A.indptr).data),
+                zlib.crc32(np.ascontiguousarray(A.indices).data))
 
     def factorize(self, A: sp.spmatrix, *, positive_definite: bool = False) -> Factorization:
         A = sp.csc_matrix(A)
         n = A.shape[0]
         if self.method == "superlu":
             return superlu(A)
-        key = (A.shape, A.nnz, hash(A.indices[: min(A.nnz, 4096)].tobytes()))
+        key = self._pattern_key(A)
         with warnings.catch_warnings():
             warnings.simplefilter("error", getattr(_cholmod, "CholmodWarning", Warning))
             try:
-                if self._symbolic is None or key != self._pattern_key:
+                symbolic = self._symbolic.pop(key, None)
+                if symbolic is None:
                     # nested dissection gave the least fill on the arm (5.4M vs 5.6M nnz(L) for AMD)
-                    self._symbolic = _cholmod.analyze(A, mode="supernodal", ordering_method="nesdis")
-                    self._pattern_key = key
+                    symbolic = _cholmod.analyze(A, mode="supernodal", ordering_method="nesdis")
+                self._symbolic[key] = symbolic  # most recently used last
+                while len(self._symbolic) > self.max_patterns:
+                    self._symbolic.pop(next(iter(self._symbolic)))
                 with factor_threads():
-                    f = self._symbolic.cholesky(A)
+                    f = symbolic.cholesky(A)
                 return Factorization("cholmod", f.solve_A, n, logdet=f.logdet)
             except (_cholmod.CholmodNotPositiveDefiniteError, _cholmod.CholmodError, Warning) as exc:
                 if positive_definite:

@@ -201,9 +201,11 @@ def run_scheduled(run: ReproduceRun, lin, st: dict) -> dict:
     def scheduled():
         Zs = scheduling_pressures(lin, S["schedule_points"], z_max=run.zmax, curl_fraction=S["curl_fraction"],
                                   radius=S["circle_radius"], center_offset=S["circle_center_offset"],
-                                  n_path=S["schedule_path_points"], model=run.model, u_rest=st["u"])
+                                  n_path=S["schedule_path_points"], model=run.model, u_rest=st["u"],
+                                  return_states=True)
+        Zs, starts = Zs
         sc, _ = synthesize_scheduled(run.model, Zs, z_max=run.zmax, u_rest=st["u"], verbose=False,
-                                     damping=S["schedule_damping"])
+                                     damping=S["schedule_damping"], starts=starts)
         return {"ctrl": sc, "points": sc.point_info, "seconds": sc.info["seconds_total"]}
 
     keys = ("schedule_points", "schedule_path_points", "curl_fraction", "circle_radius", "circle_center_offset",
