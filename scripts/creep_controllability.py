@@ -11,12 +11,11 @@ K phi = lam D phi, lam < 20 1/s). Prints and writes:
 * the slowest closed-loop rate of the ROM's LQR gain (the weights of ``lqr_gain``) over input weights 1e-4 ... 1e5;
 * the LQR cost (from the creep mode's eigenvector as initial state) of no feedback, of the LQR gain and of a modal
   feedback that moves only the creep pole by 4 1/s;
-* the certified synthesis at that point (:func:`softjax.control.synthesize`): the input weight it needs and the
-  ROM's decay rate open / closed loop.
+* the certified synthesis at that point (the family's own, :func:`softjax.control.synthesize_scheduled` with the
+  curled pressures alone): the input weight it needs and the ROM's decay rate open / closed loop.
 """
 
 import argparse
-import dataclasses
 import json
 import time
 import warnings
@@ -27,12 +26,11 @@ import scipy.linalg as sla
 import scipy.sparse.linalg as spla
 
 import softjax as sj
-from softjax import control as C
 from softjax import experiments as X
 from softjax.control.design import lqr_gain
 from softjax.pipeline._config import shipped_robot_path
 from softjax.robot import tip_marker
-from softjax.rom import reduce_linearization
+from softjax.control.scheduled import synthesize_scheduled
 
 
 def main():
@@ -48,16 +46,14 @@ def main():
     eq0 = sj.solve_equilibrium(model)
     lin0 = sj.linearize(model, eq0.u)
     zc = X.curled_pressures(lin0, z_max=zmax)
-    eq = sj.solve_equilibrium(model, None, zc, u0=eq0.u)
-    lin = sj.linearize(model, eq.u, zc)
-    lin = dataclasses.replace(lin, D=(lin.alpha * lin.M + lin.beta * lin0.K).tocsr())  # the plant's own D
-    _, V = sj.lowest_modes(lin.K, lin.M, 5)
-    lam, W = spla.eigsh(lin.K.tocsc(), k=4, M=lin.D.tocsc(), sigma=0, which="LM")
-    slow = W[:, lam < 20.0]
-    rom = reduce_linearization(lin, np.hstack([V, slow]), 10 + 2 * slow.shape[1])
+    # the scheduled family's own point at the curled pose (plant D, 5 modes + creep vectors, certified controller)
+    sc, lins = synthesize_scheduled(model, zc[None, :], z_max=zmax, u_rest=eq0.u)
+    lin, ctrl = lins[0], sc.points[0]
+    rom = ctrl.rom
+    lam = spla.eigsh(lin.K.tocsc(), k=4, M=lin.D.tocsc(), sigma=0, which="LM", return_eigenvectors=False)
     tip = list(lin.marker_names).index(tip_marker(lin.marker_names))
     res = {"mesh": a.mesh, "free_dofs": lin.n, "creep_rates_per_s": sorted(float(x) for x in lam),
-           "creep_vectors": int(slow.shape[1])}
+           "creep_vectors": int(sc.point_info[0]["creep_vectors"])}
 
     w_, VL, VR = sla.eig(rom.A, left=True, right=True)
     j = int(np.argmax(w_.real))
@@ -103,7 +99,6 @@ def main():
     print("  cost from the creep mode: " + ", ".join(f"{k_} {c:.4g}" for k_, c in res["cost_from_creep_mode"].items())
           + f"; modal feedback rates {np.round(res['modal_feedback_rates_per_s'], 3)} 1/s", flush=True)
 
-    ctrl = C.synthesize(lin, rom, z_max=zmax, verbose=False)
     res["certified"] = {k_: float(ctrl.info[k_]) for k_ in ("input_weight", "certified_rate", "rom_open_loop_rate",
                                                            "rom_closed_loop_rate")}
     print(f"  certified synthesis: input weight {ctrl.info['input_weight']:g}, ROM decay "
