@@ -26,6 +26,7 @@ __all__ = ["inverse_statics", "tracking_metrics", "curled_target", "curled_press
            "TASKS", "PLANTS"]
 
 TASKS = ("to-rest", "to-curled", "circle")
+FEEDFORWARDS = ("quasi-static", "dynamic", "iterated")
 PLANTS = ("linear", "nonlinear")
 
 
@@ -240,6 +241,40 @@ def _plant(lin, plant, dt, model=None, material=None, mismatch=None):
     raise SoftjaxError(f"unknown plant {plant!r} (linear, nonlinear)")
 
 
+def _iterated_circle_feedforward(lin, ctrl, plant, dt, model, material, mismatch, sim, init, dyn_ff, tg, P,
+                                 duration, period, tip_i):
+    """The circle's ``"iterated"`` feedforward: :func:`softjax.control.feedforward.iterated_feedforward` of the
+    controller's dynamic feedforward on the controller's full-order model (the plant without its mismatch), from
+    the model's rest equilibrium; cached on the controller per (model, plant kind, dt, reference), so the mismatch
+    study's plants reuse it."""
+    from .control.feedforward import iterated_feedforward
+
+    key = (id(model), plant, float(dt), None if material is None else tuple(float(x) for x in material),
+           hash(np.asarray(tg).tobytes()), hash(np.rint(np.asarray(P) / 1e-9).astype(np.int64).tobytes()))
+    cache = ctrl.__dict__.setdefault("_feedforward_cache", {})
+    if key in cache:
+        return cache[key]
+    if mismatch:  # the controller's model: nominal material and damping, its own rest equilibrium
+        msim = _plant(lin, plant, dt, model, material, None)
+        u0 = solve_equilibrium(model, material, np.asarray(lin.z0), np.asarray(msim.g), u0=msim.reference_u).u
+        start = {"u0": u0}
+    else:
+        msim, start = sim, dict(init)
+    names = list(lin.actuator_names)
+    runs = {}
+
+    def simulate(Z):
+        sc = PressureSchedule.from_dict(tg, {n: Z[:, i] for i, n in enumerate(names)}, names, interpolation="linear")
+        tr = msim.run(sc, duration, **start)
+        Yt = tr.markers.reshape(len(tr.times), -1)
+        runs[id(Z)] = (tr.times, Yt)
+        return np.stack([np.interp(tg, tr.times, Yt[:, j]) for j in range(Yt.shape[1])], axis=1)
+
+    Z, Y, info = iterated_feedforward(dyn_ff, simulate, P, tip_row=tip_i, axes=(0, 1), times=tg, after=period)
+    cache[key] = out = (Z, Y, info, runs[id(Z)])
+    return out
+
+
 def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, material=None, dt: float | None = None,
                    duration: float | None = None, z_curled=None, target=None, radius: float | None = None,
                    center_offset: float | None = None, curl_fraction: float = 1.0, period: float = 4.0,
@@ -264,9 +299,11 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
     of simulated again (e.g. to compare two controllers). ``valve_time_constant`` (s): the cavity pressures follow
     the commanded ones (open-loop schedule or controller output) through a first-order lag, the proportional
     valves' and tubing's response; 0 = ideal valves. The controller's observer is not told (unmodelled).
-    ``feedforward`` (circle): ``"quasi-static"`` (inverse statics at each reference sample) or ``"dynamic"`` (the
+    ``feedforward`` (circle): ``"quasi-static"`` (inverse statics at each reference sample), ``"dynamic"`` (the
     controller's reduced inverse dynamics with the full-order static correction,
-    :mod:`softjax.control.feedforward`). ``plant_mismatch`` (nonlinear plant only): ``{"E": f_E, "damping": f_d}``
+    :mod:`softjax.control.feedforward`) or ``"iterated"`` (that one corrected by iterative learning on the
+    controller's full-order model, :func:`~softjax.control.feedforward.iterated_feedforward`; the plant's
+    mismatch is not seen by it). ``plant_mismatch`` (nonlinear plant only): ``{"E": f_E, "damping": f_d}``
     scales the plant's Young's modulus and both Rayleigh coefficients against the controller's model; targets
     (the pose tasks' target tip, the circle's rest tip) then come from the controller's model, while the plant
     starts from its own equilibrium."""
@@ -281,8 +318,8 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
     rom = ctrl.rom
     if rom is None:
         raise SoftjaxError("controller file has no ROM (needed for the reference state)")
-    if feedforward not in ("quasi-static", "dynamic"):
-        raise SoftjaxError(f"unknown feedforward {feedforward!r} (quasi-static, dynamic)")
+    if feedforward not in FEEDFORWARDS:
+        raise SoftjaxError(f"unknown feedforward {feedforward!r} ({', '.join(FEEDFORWARDS)})")
     mismatch = {k: float(v) for k, v in (plant_mismatch or {}).items()}
     if set(mismatch) - {"E", "damping"} or any(not v > 0 for v in mismatch.values()):
         raise SoftjaxError(f"plant mismatch {plant_mismatch!r}: give positive factors for 'E' and/or 'damping'")
@@ -347,10 +384,18 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         P = ref_fn(tg)
         p_lin0 = np.asarray(lin.markers_q0).reshape(-1, 3)[tip_i]
         ff_info = {}
-        if feedforward == "dynamic" and hasattr(ctrl, "quasi_static"):  # scheduled: blend of the points' own
-            Z, Y, ff_info = ctrl.dynamic_feedforward(tg, P)
-        elif feedforward == "dynamic":  # relative to the linear model's own rest tip, as the quasi-static one
-            Z, Y, ff_info = ctrl.dynamic_feedforward(tg, P - rest_tip + p_lin0, static_gain=static_gain(lin))
+        if hasattr(ctrl, "quasi_static"):  # scheduled: blend of the points' own
+            dyn_ff = lambda targets: ctrl.dynamic_feedforward(tg, targets)  # noqa: E731
+        else:  # relative to the linear model's own rest tip, as the quasi-static one
+            G_lin = static_gain(lin)
+            dyn_ff = lambda targets: ctrl.dynamic_feedforward(tg, targets - rest_tip + p_lin0,  # noqa: E731
+                                                              static_gain=G_lin)
+        model_run = None
+        if feedforward == "iterated":
+            Z, Y, ff_info, model_run = _iterated_circle_feedforward(lin, ctrl, plant, dt, model, material, mismatch,
+                                                                    sim, init, dyn_ff, tg, P, duration, period, tip_i)
+        elif feedforward == "dynamic":
+            Z, Y, ff_info = dyn_ff(P)
         elif hasattr(ctrl, "quasi_static"):  # scheduled: the blend of the points' local inverse statics
             Z, Y = ctrl.quasi_static(P)
         else:
@@ -367,13 +412,31 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         U = Z - z0[None, :]
         Xs = ctrl.reference_trajectory(tg, U, Y)  # observer fixed points, x_r's velocity from d/dt of its d_r
 
-        def reference(t):
+        def sampled_reference(t):
             j = int(np.clip(np.searchsorted(tg, t, side="right") - 1, 0, len(tg) - 2))
             a = (t - tg[j]) / (tg[j + 1] - tg[j])
             return (1 - a) * U[j] + a * U[j + 1], (1 - a) * Xs[j] + a * Xs[j + 1]
 
+        reference = sampled_reference
+
         xi0 = ctrl.steady_state(np.zeros(m), y_rest)  # the observer starts from the measured rest
         after = period
+        if model_run is not None:
+            # the reference state: the observer run along the model's own trajectory under the schedule (the
+            # pressure z_j = schedule(t_j + dt) the open loop applies over the step after the sample t_j, the
+            # model's markers at t_j), so that on a plant equal to the model the closed loop is the open loop
+            tm, Ym = model_run
+            tj = np.arange(0.0, duration + 0.5 * h, h)
+            Yj = np.stack([np.interp(tj, tm, Ym[:, c]) for c in range(Ym.shape[1])], axis=1)
+            Zj = sched.sample(np.minimum(tj + dt, tg[-1]))
+            Xj = ctrl.observer_trajectory(Zj, Yj, ctrl.steady_state(np.zeros(m), y_rest_model))
+            Uj = Zj - z0[None, :]
+
+            def model_reference(t):
+                j = int(np.clip(np.rint(t / h), 0, len(tj) - 1))
+                return Uj[j], Xj[j]
+
+            reference = model_reference
 
     kw = {"d0": init["d0"]} if plant == "linear" else {"u0": init["u0"]}  # start at the plant's own equilibrium
     if valve_time_constant < 0:
@@ -438,6 +501,9 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
             metrics["feedforward_model_error_m"] = ff_info["max_error_m"]
         if "seconds" in ff_info:
             metrics["feedforward_seconds"] = ff_info["seconds"]
+        if "history_m" in ff_info:
+            metrics["feedforward_iterations"] = ff_info["iterations"]
+            metrics["feedforward_model_error_history_m"] = list(ff_info["history_m"])
     if mismatch:
         metrics["plant_mismatch"] = mismatch
     return ExperimentResult(task, plant, times, ref, tr_o.markers[:, tip_i], tr_c.markers[:, tip_i], zc,

@@ -184,3 +184,70 @@ def test_mismatch_study_resumes_without_rerunning(arm_ctrl, arm_model):
     out = X.mismatch_study(lin, ctrl, arm_model, corners=[(1.2, 0.8)], done=done,
                            on_result=lambda e: pytest.fail("nothing should run"))
     assert out == done and out[0] is not done[0]
+
+
+def test_iterated_feedforward_learns_the_model_it_simulates():
+    """Iterative learning on the model with a biased, static inverse (20 % gain error) of a lagged plant: the
+    error falls each round, the best iterate is returned, and the tolerance stops it."""
+    from softjax.control.feedforward import iterated_feedforward
+
+    t = np.arange(0.0, 4.0, 0.02)
+    P = np.stack([0.01 * np.sin(2 * np.pi * t / 2), 0.01 * np.cos(2 * np.pi * t / 2) - 0.01, 0 * t], axis=1)
+
+    def feedforward(Q):
+        return Q[:, :2] / 1.2, None, {}  # believes the gain is 1.2 and the response instantaneous
+
+    def simulate(Z):  # gain 1, first-order lag (time constant 0.05 s)
+        y, out = np.zeros(2), []
+        for z in Z:
+            y = y + (0.02 / 0.05) * (z - y) if len(out) else z.copy()
+            out.append(np.concatenate([y, [0.0]]))
+        return np.array(out)
+
+    Z, Y, info = iterated_feedforward(feedforward, simulate, P, tip_row=0, times=t, after=1.0, iterations=8,
+                                      tol=1e-9)
+    h = info["history_m"]
+    assert info["iterations"] == 8 and len(h) == 8
+    assert all(b < a for a, b in zip(h, h[1:]))
+    assert h[-1] < 0.05 * h[0] and info["max_error_m"] == min(h) and info["best"] == 7
+    np.testing.assert_allclose(Y, simulate(Z))
+    _, _, info2 = iterated_feedforward(feedforward, simulate, P, tip_row=0, times=t, after=1.0, iterations=8,
+                                       tol=h[2] * 1.0001)
+    assert info2["iterations"] == 3
+    # an inverse of the wrong sign: learning cannot work; it stops within three rounds, keeping the first iterate
+    _, _, info3 = iterated_feedforward(lambda Q: (-Q[:, :2], None, {}), simulate, P, tip_row=0, times=t,
+                                       after=1.0, iterations=8)
+    assert info3["iterations"] <= 3 and info3["best"] == 0
+    with pytest.raises(ControlError, match="iterations"):
+        iterated_feedforward(feedforward, simulate, P, tip_row=0, iterations=0)
+    with pytest.raises(ControlError, match="non-finite"):
+        iterated_feedforward(feedforward, simulate, np.full_like(P, np.nan), tip_row=0)
+    with pytest.raises(ControlError, match="no sample"):
+        iterated_feedforward(feedforward, simulate, P, tip_row=0, times=t, after=10.0)
+
+
+def test_iterated_circle_feedforward_beats_the_reduced_one_on_the_full_order_model(arm_ctrl):
+    """``feedforward="iterated"`` on the linear full-order plant (the model it iterates on): the open loop tracks
+    better than with the ROM's dynamic feedforward alone, its model error per round is reported, the closed loop is
+    the open loop (zero correction on a plant equal to the model), and a second run reuses the cached schedule."""
+    from softjax import experiments as X
+
+    lin, rom, ctrl = arm_ctrl
+    kw = dict(radius=0.01, center_offset=0.0125, period=0.5, periods=1)  # fast: the ROM misses 0.5 mm
+    rd = X.run_experiment(lin, ctrl, "circle", "linear", feedforward="dynamic", **kw)
+    ri = X.run_experiment(lin, ctrl, "circle", "linear", feedforward="iterated", **kw)
+    m = ri.metrics
+    assert m["feedforward"] == "iterated" and m["feedforward_iterations"] >= 2
+    h = m["feedforward_model_error_history_m"]
+    assert h[0] == pytest.approx(rd.metrics["open_loop"]["max_error_m"], rel=0.05)
+    assert m["open_loop"]["max_error_m"] < 0.5 * rd.metrics["open_loop"]["max_error_m"]
+    assert m["open_loop"]["max_error_m"] == pytest.approx(min(h), rel=0.15)  # on the grid vs at every step
+    # the reference state is the observer run along the model's own trajectory: on a plant equal to the model
+    # (no noise) the closed loop is the open loop, the feedback's correction zero
+    scale = np.abs(ri.open_tip - ri.open_tip[0]).max()
+    np.testing.assert_allclose(ri.closed_tip, ri.open_tip, rtol=0, atol=1e-6 * scale)  # 25 nm; round-off of eq. 17
+    np.testing.assert_allclose(ri.closed_pressures, ri.open_pressures[1:len(ri.closed_pressures) + 1], rtol=0,
+                               atol=1e-6 * np.abs(ri.open_pressures).max())
+    ri2 = X.run_experiment(lin, ctrl, "circle", "linear", feedforward="iterated", **kw)
+    assert ri2.metrics["open_loop"]["max_error_m"] == m["open_loop"]["max_error_m"]
+    assert ri2.metrics["feedforward_seconds"] == m["feedforward_seconds"]  # the cached schedule

@@ -154,9 +154,10 @@ def _add_reduction_and_control_commands(sub) -> None:
                    help="first-order lag (s) of the applied pressures behind the commanded ones (0: ideal valves)")
     s.add_argument("--period", type=float, default=4.0, help="circle period in s")
     s.add_argument("--noise", type=float, default=0.0, help="marker noise (std, m) seen by the controller")
-    s.add_argument("--feedforward", default="quasi-static", choices=["quasi-static", "dynamic"],
-                   help="circle feedforward: inverse statics per sample, or the controller ROM's bounded inverse "
-                        "dynamics with the full-order static correction")
+    s.add_argument("--feedforward", default="quasi-static", choices=["quasi-static", "dynamic", "iterated"],
+                   help="circle feedforward: inverse statics per sample, the controller ROM's bounded inverse "
+                        "dynamics with the full-order static correction, or that one iterated on the full-order "
+                        "model (iterative learning on the model: a few simulations more)")
     s.add_argument("--plant-young-factor", type=float, default=1.0,
                    help="nonlinear plant's Young's modulus / the controller model's (model mismatch)")
     s.add_argument("--plant-damping-factor", type=float, default=1.0,

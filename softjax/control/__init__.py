@@ -31,7 +31,7 @@ from .certificate import (
 from .controller import Controller, load_controller
 from .design import design_observer, lqr_gain, synthesize
 from .errors import ControlError, InfeasibleLMI
-from .feedforward import feedforward_model, inverse_dynamics
+from .feedforward import feedforward_model, inverse_dynamics, iterated_feedforward
 from .scheduled import ScheduledController, scheduling_pressures, synthesize_scheduled
 
 __all__ = [
@@ -40,5 +40,5 @@ __all__ = [
     "design_observer", "Controller", "synthesize", "load_controller", "closed_loop_rightmost",
     "sampled_closed_loop_eigenvalues", "ExtendedCertificate", "extended_certificate", "certify_gain",
     "full_order_certificate", "reduced_certificate_value", "ScheduledController", "synthesize_scheduled",
-    "scheduling_pressures", "inverse_dynamics", "feedforward_model",
+    "scheduling_pressures", "inverse_dynamics", "feedforward_model", "iterated_feedforward",
 ]

@@ -39,6 +39,15 @@ class SampledFeedback:
 
         return fb
 
+    def observer_trajectory(self, Z, Y, xi0) -> np.ndarray:
+        """The observer's states (K + 1, n) along given samples: xi_0 = xi0, xi_k+1 = observe(xi_k, Z[k], Y[k])
+        (Z (K, m) Pa applied, Y (K, p) m measured) — e.g. the reference state of a trajectory the model predicts,
+        so that on a plant equal to the model the closed loop follows it with zero feedback."""
+        xs = [np.array(xi0, dtype=np.float64).reshape(-1)]
+        for z, y in zip(np.asarray(Z, dtype=np.float64), np.asarray(Y, dtype=np.float64)):
+            xs.append(self.observe(xs[-1], z, y))
+        return np.array(xs)
+
     def save(self, path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -17,6 +17,10 @@ tested), so the dynamic schedule differs from the quasi-static one only by what 
 ``exact=True`` the tracking is an equality constraint instead (then an exact active-set polish of the
 equality-constrained least squares, so a reachable reference is tracked on the model to round-off); if the reference
 is not reachable within the bounds it falls back to the penalty and ``info["mode"]`` says so.
+
+:func:`iterated_feedforward` goes one step further: iterative learning on the *full-order* model (eq. 1) — the
+reduced feedforward of targets shifted by the full-order model's own tracking error, repeated — so that the schedule
+tracks on the nonlinear model, not only on its ROMs (the ROMs' creep and linearization errors removed).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import numpy as np
 
 from .errors import ControlError
 
-__all__ = ["inverse_dynamics", "feedforward_model"]
+__all__ = ["inverse_dynamics", "feedforward_model", "iterated_feedforward"]
 
 
 def feedforward_model(rom, h: float, static_gain=None):
@@ -168,3 +172,50 @@ def _polish(x, A, b, H, tol: float = 1e-7):
     if np.all(xn >= -1e-12) and np.all(xn <= 1 + 1e-12):
         return np.clip(xn, 0.0, 1.0)
     return x
+
+
+def iterated_feedforward(feedforward, simulate, targets, *, tip_row: int, axes=(0, 1), times=None,
+                         after: float = 0.0, iterations: int = 8, tol: float = 2e-4, gain: float = 1.0):
+    """Iterative learning control on the model: P_0 = targets, z_k = feedforward(P_k), y_k = simulate(z_k),
+    P_{k+1} = P_k + gain (targets - y_k,tip) on ``axes`` — the reduced (or any approximate) inverse ``feedforward``
+    corrected by the full-order model's own tracking error, so that the schedule tracks on that model.
+
+    ``feedforward(P) -> (Z (T, m) Pa, Y, info)`` (e.g. :meth:`Controller.dynamic_feedforward` on fixed times);
+    ``simulate(Z) -> Y (T, p) m``, the model's markers on the same samples (``tip_row``: the tip marker's index).
+    The error is max_t |targets - y_tip|(axes) over samples at ``times >= after`` (all if ``times`` is None). Stops
+    at ``iterations`` feedforward + simulation pairs, at an error <= ``tol`` (m), when the error grows past twice
+    the best, or after two rounds without a better iterate (the approximate inverse too far off for learning:
+    e.g. a linearization at rest used far from rest). Returns the best iterate's (Z, Y (its simulated markers), info) with info["max_error_m"] (the best),
+    info["history_m"] (every iterate's), info["iterations"] (pairs run), info["best"] (its index) and the seconds of
+    the feedforward solves and the simulations."""
+    targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
+    if not np.all(np.isfinite(targets)):
+        raise ControlError("iterated feedforward: non-finite targets")
+    if iterations < 1 or not gain > 0:
+        raise ControlError(f"iterated feedforward: iterations must be >= 1 and gain > 0, got {iterations}, {gain}")
+    ax = list(axes)
+    mask = np.ones(len(targets), bool) if times is None else np.asarray(times, dtype=np.float64) >= after - 1e-12
+    if not mask.any():
+        raise ControlError(f"iterated feedforward: no sample at or after t = {after} s")
+    P = targets.copy()
+    best, hist, t_ff, t_sim = None, [], 0.0, 0.0
+    for k in range(iterations):
+        t0 = time.perf_counter()
+        Z, _, _ = feedforward(P)
+        t1 = time.perf_counter()
+        Y = np.asarray(simulate(Z), dtype=np.float64)
+        t2 = time.perf_counter()
+        t_ff, t_sim = t_ff + t1 - t0, t_sim + t2 - t1
+        if Y.shape[0] != len(targets) or not np.all(np.isfinite(Y)):
+            raise ControlError("iterated feedforward: the simulation returned the wrong shape or non-finite markers")
+        e = targets - Y[:, 3 * tip_row:3 * tip_row + 3]
+        err = float(np.max(np.linalg.norm(e[mask][:, ax], axis=1)))
+        hist.append(err)
+        if best is None or err < best[0]:
+            best = (err, k, Z, Y)
+        if err <= tol or err > 2.0 * best[0] or k - best[1] >= 2:
+            break  # converged, diverging, or two rounds without a better iterate
+        P[:, ax] = P[:, ax] + gain * e[:, ax]
+    err, k, Z, Y = best
+    return Z, Y, {"max_error_m": err, "history_m": hist, "iterations": len(hist), "best": k,
+                  "feedforward_seconds": t_ff, "simulation_seconds": t_sim, "seconds": t_ff + t_sim}

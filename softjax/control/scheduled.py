@@ -152,13 +152,18 @@ class ScheduledController(SampledFeedback):
         w = self.weights(y.reshape(-1, 3)[self.tip_row])
         # sum_i w_i (z0_i + u_i) with u_i = (u_ref + z0 - z0_i) - L_i (x_hat_i - x_ref_i): eq. 18 at every point
         z = np.clip(self.z0 + u_ref - self._L @ (np.repeat(w, self._sizes) * (self.xi - xi_ref)), 0.0, self.z_max)
-        # eq. 17 at every point, y - y0_i formed first (F y and F y0 are ~1e3 times their difference)
-        self.xi = self._A @ self.xi + self._B @ z + self._c + self._F @ (y.reshape(1, -1) - self._Y0).reshape(-1)
+        self.xi = self.observe(self.xi, z, y)
         self.log_t.append(float(t))
         self.log_z.append(z)
         self.log_xi.append(self.xi.copy())
         self.log_w.append(w)
         return z
+
+    def observe(self, xi, z, y) -> np.ndarray:
+        """Every point's observer update (eq. 17) for applied pressures z (Pa) and markers y (m), stacked."""
+        # y - y0_i formed first (F y and F y0 are ~1e3 times their difference)
+        y = np.asarray(y, dtype=np.float64)
+        return self._A @ xi + self._B @ z + self._c + self._F @ (y.reshape(1, -1) - self._Y0).reshape(-1)
 
     def steady_state(self, u, y) -> np.ndarray:
         """Every point's observer fixed point for constant pressures z = z0 + u and markers y, stacked (y None:

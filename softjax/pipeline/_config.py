@@ -54,7 +54,7 @@ def experiment_settings(mesh):
                 snapshot_fraction=0.75, snapshot_duration=0.5, workspace_fractions=(0.5, 1.0), id_duration=2.0,
                 id_dt=0.01,
                 id_max_iter=200, vtu_stride=25, schedule_points=11, schedule_path_points=2, schedule_damping="plant",
-                circle_feedforward="dynamic", mismatch_corners=((1.2, 0.8), (0.8, 1.2)), mismatch_noise=2e-4,
+                circle_feedforward="iterated", mismatch_corners=((1.2, 0.8), (0.8, 1.2)), mismatch_noise=2e-4,
                 mismatch_curl_fraction=0.8)
 
 

@@ -216,6 +216,13 @@ def _ff_text(c, model: str) -> str:
     if c.get("feedforward") == "dynamic":
         return (f"bounded inverse dynamics of the controller's ROM with the full-order static correction of {model} "
                 "(`softjax.control.feedforward`)")
+    if c.get("feedforward") == "iterated":
+        hist = c.get("feedforward_model_error_history_m") or []
+        tail = (" (model error per iteration " + " → ".join(f"{1e3 * e:.2f}" for e in hist) + " mm)") if hist else ""
+        return (f"bounded inverse dynamics of the controller's ROM with the full-order static correction of {model}, "
+                "iterated on the full-order nonlinear model (iterative learning on the model: each round shifts the "
+                "targets by the model's own tracking error; `softjax.control.feedforward.iterated_feedforward`)"
+                + tail)
     return f"inverse statics on {model}"
 
 
@@ -312,7 +319,9 @@ def _scheduled(m) -> list:
         "pressures are the blend of the points' control laws with inverse-distance weights of the measured tip "
         "(bumpless by construction); the circle's feedforward is the same blend of the points' "
         + ("bounded reduced inverse dynamics (each with its full-order static correction). "
-           if cs.get("feedforward") == "dynamic" else "inverse statics. ") +
+           if cs.get("feedforward") == "dynamic" else
+           "bounded reduced inverse dynamics (each with its full-order static correction), iterated on the "
+           "full-order nominal model. " if cs.get("feedforward") == "iterated" else "inverse statics. ") +
         "Certified: each frozen loop; the scheduled loop on the nonlinear plant is checked by these runs only.", "",
         "| nonlinear plant | to rest, single point | to rest, scheduled | to curled, single point | "
         "to curled, scheduled |", "|---|---|---|---|---|",
