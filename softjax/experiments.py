@@ -27,6 +27,7 @@ __all__ = ["inverse_statics", "tracking_metrics", "curled_target", "curled_press
 
 TASKS = ("to-rest", "to-curled", "circle")
 FEEDFORWARDS = ("quasi-static", "dynamic", "iterated")
+ITERATED_LOWPASS_HZ = 1.5  # the iterated feedforward's Q-filter (Hz)
 PLANTS = ("linear", "nonlinear")
 
 
@@ -270,7 +271,9 @@ def _iterated_circle_feedforward(lin, ctrl, plant, dt, model, material, mismatch
         runs[id(Z)] = (tr.times, Yt)
         return np.stack([np.interp(tg, tr.times, Yt[:, j]) for j in range(Yt.shape[1])], axis=1)
 
-    Z, Y, info = iterated_feedforward(dyn_ff, simulate, P, tip_row=tip_i, axes=(0, 1), times=tg, after=period)
+    # Q-filter at 1.5 Hz: below the arm's first mode (2.0-2.4 Hz), 6x the circle's frequency
+    Z, Y, info = iterated_feedforward(dyn_ff, simulate, P, tip_row=tip_i, axes=(0, 1), times=tg, after=period,
+                                      lowpass_hz=ITERATED_LOWPASS_HZ)
     cache[key] = out = (Z, Y, info, runs[id(Z)])
     return out
 

@@ -218,6 +218,14 @@ def test_iterated_feedforward_learns_the_model_it_simulates():
     _, _, info3 = iterated_feedforward(lambda Q: (-Q[:, :2], None, {}), simulate, P, tip_row=0, times=t,
                                        after=1.0, iterations=8)
     assert info3["iterations"] <= 3 and info3["best"] == 0
+    # with the Q-filter (2 Hz, the reference's 0.5 Hz passes) it still learns the reference
+    _, _, info4 = iterated_feedforward(feedforward, simulate, P, tip_row=0, times=t, after=1.0, iterations=8,
+                                       tol=1e-9, lowpass_hz=2.0)
+    assert info4["history_m"][-1] < 0.1 * info4["history_m"][0]
+    with pytest.raises(ControlError, match="sample times"):
+        iterated_feedforward(feedforward, simulate, P, tip_row=0, lowpass_hz=2.0)
+    with pytest.raises(ControlError, match="Nyquist"):
+        iterated_feedforward(feedforward, simulate, P, tip_row=0, times=t, lowpass_hz=30.0)
     with pytest.raises(ControlError, match="iterations"):
         iterated_feedforward(feedforward, simulate, P, tip_row=0, iterations=0)
     with pytest.raises(ControlError, match="non-finite"):

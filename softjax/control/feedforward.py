@@ -175,7 +175,8 @@ def _polish(x, A, b, H, tol: float = 1e-7):
 
 
 def iterated_feedforward(feedforward, simulate, targets, *, tip_row: int, axes=(0, 1), times=None,
-                         after: float = 0.0, iterations: int = 8, tol: float = 2e-4, gain: float = 1.0):
+                         after: float = 0.0, iterations: int = 8, tol: float = 2e-4, gain: float = 1.0,
+                         lowpass_hz: float | None = None):
     """Iterative learning control on the model: P_0 = targets, z_k = feedforward(P_k), y_k = simulate(z_k),
     P_{k+1} = P_k + gain (targets - y_k,tip) on ``axes`` — the reduced (or any approximate) inverse ``feedforward``
     corrected by the full-order model's own tracking error, so that the schedule tracks on that model.
@@ -185,7 +186,10 @@ def iterated_feedforward(feedforward, simulate, targets, *, tip_row: int, axes=(
     The error is max_t |targets - y_tip|(axes) over samples at ``times >= after`` (all if ``times`` is None). Stops
     at ``iterations`` feedforward + simulation pairs, at an error <= ``tol`` (m), when the error grows past twice
     the best, or after two rounds without a better iterate (the approximate inverse too far off for learning:
-    e.g. a linearization at rest used far from rest). Returns the best iterate's (Z, Y (its simulated markers), info) with info["max_error_m"] (the best),
+    e.g. a linearization at rest used far from rest). ``lowpass_hz``: the learning's Q-filter — each round's
+    error correction passes a zero-phase 2nd-order Butterworth low-pass (scipy ``filtfilt``; needs uniform
+    ``times``), so that the rounds do not learn corrections near the grid's Nyquist frequency, which the linear
+    interpolation between samples turns into kinks that ring the arm's higher modes between the samples. Returns the best iterate's (Z, Y (its simulated markers), info) with info["max_error_m"] (the best),
     info["history_m"] (every iterate's), info["iterations"] (pairs run), info["best"] (its index) and the seconds of
     the feedforward solves and the simulations."""
     targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
@@ -197,6 +201,20 @@ def iterated_feedforward(feedforward, simulate, targets, *, tip_row: int, axes=(
     mask = np.ones(len(targets), bool) if times is None else np.asarray(times, dtype=np.float64) >= after - 1e-12
     if not mask.any():
         raise ControlError(f"iterated feedforward: no sample at or after t = {after} s")
+    smooth = None
+    if lowpass_hz is not None:
+        from scipy.signal import butter, filtfilt
+
+        if times is None:
+            raise ControlError("iterated feedforward: lowpass_hz needs the sample times")
+        dts = np.diff(np.asarray(times, dtype=np.float64))
+        if len(dts) < 12 or np.ptp(dts) > 1e-9 * dts.mean():
+            raise ControlError("iterated feedforward: lowpass_hz needs >= 13 uniform samples")
+        wn = 2.0 * float(lowpass_hz) * dts.mean()
+        if not 0 < wn < 1:
+            raise ControlError(f"iterated feedforward: lowpass_hz {lowpass_hz} must lie in (0, Nyquist)")
+        b, a = butter(2, wn)
+        smooth = lambda e: filtfilt(b, a, e, axis=0)  # noqa: E731
     P = targets.copy()
     best, hist, t_ff, t_sim = None, [], 0.0, 0.0
     for k in range(iterations):
@@ -215,7 +233,7 @@ def iterated_feedforward(feedforward, simulate, targets, *, tip_row: int, axes=(
             best = (err, k, Z, Y)
         if err <= tol or err > 2.0 * best[0] or k - best[1] >= 2:
             break  # converged, diverging, or two rounds without a better iterate
-        P[:, ax] = P[:, ax] + gain * e[:, ax]
+        P[:, ax] = P[:, ax] + gain * (e[:, ax] if smooth is None else smooth(e[:, ax]))
     err, k, Z, Y = best
     return Z, Y, {"max_error_m": err, "history_m": hist, "iterations": len(hist), "best": k,
                   "feedforward_seconds": t_ff, "simulation_seconds": t_sim, "seconds": t_ff + t_sim}
