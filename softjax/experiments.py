@@ -504,6 +504,8 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
             metrics["feedforward_model_error_m"] = ff_info["max_error_m"]
         if "seconds" in ff_info:
             metrics["feedforward_seconds"] = ff_info["seconds"]
+        if "failed" in ff_info:
+            metrics["feedforward_stopped_by"] = ff_info["failed"]
         if "history_m" in ff_info:
             metrics["feedforward_iterations"] = ff_info["iterations"]
             metrics["feedforward_model_error_history_m"] = list(ff_info["history_m"])

@@ -218,6 +218,19 @@ def test_iterated_feedforward_learns_the_model_it_simulates():
     _, _, info3 = iterated_feedforward(lambda Q: (-Q[:, :2], None, {}), simulate, P, tip_row=0, times=t,
                                        after=1.0, iterations=8)
     assert info3["iterations"] <= 3 and info3["best"] == 0
+    # a round whose simulation fails ends the learning with the best iterate so far; a failing first round raises
+    calls = []
+
+    def fragile(Z):
+        calls.append(1)
+        if len(calls) > 2:
+            raise sj.ConvergenceError("nonlinear step did not converge")
+        return simulate(Z)
+
+    _, _, info5 = iterated_feedforward(feedforward, fragile, P, tip_row=0, times=t, after=1.0, iterations=8, tol=1e-9)
+    assert info5["iterations"] == 2 and info5["best"] == 1 and "round 2" in info5["failed"]
+    with pytest.raises(sj.ConvergenceError):
+        iterated_feedforward(feedforward, fragile, P, tip_row=0)
     # with the Q-filter (2 Hz, the reference's 0.5 Hz passes) it still learns the reference
     _, _, info4 = iterated_feedforward(feedforward, simulate, P, tip_row=0, times=t, after=1.0, iterations=8,
                                        tol=1e-9, lowpass_hz=2.0)
@@ -259,3 +272,7 @@ def test_iterated_circle_feedforward_beats_the_reduced_one_on_the_full_order_mod
     ri2 = X.run_experiment(lin, ctrl, "circle", "linear", feedforward="iterated", **kw)
     assert ri2.metrics["open_loop"]["max_error_m"] == m["open_loop"]["max_error_m"]
     assert ri2.metrics["feedforward_seconds"] == m["feedforward_seconds"]  # the cached schedule
+    import pickle
+
+    assert "_feedforward_cache" in ctrl.__dict__
+    assert "_feedforward_cache" not in pickle.loads(pickle.dumps(ctrl)).__dict__  # run-time only

@@ -89,6 +89,7 @@ class Controller(SampledFeedback):
     def __getstate__(self):  # picklable (stage cache): drop the run-time reference callable and logs
         d = self.__dict__.copy()
         d.update(reference=None, _z=None, _next=0.0, log_t=[], log_z=[], log_xi=[])
+        d.pop("_feedforward_cache", None)  # run-time schedules keyed by the model object's id
         return d
 
     def reset(self, xi0=None, reference=None):

@@ -29,6 +29,7 @@ import time
 
 import numpy as np
 
+from ..errors import SoftjaxError
 from .errors import ControlError
 
 __all__ = ["inverse_dynamics", "feedforward_model", "iterated_feedforward"]
@@ -189,7 +190,12 @@ def iterated_feedforward(feedforward, simulate, targets, *, tip_row: int, axes=(
     e.g. a linearization at rest used far from rest). ``lowpass_hz``: the learning's Q-filter — each round's
     error correction passes a zero-phase 2nd-order Butterworth low-pass (scipy ``filtfilt``; needs uniform
     ``times``), so that the rounds do not learn corrections near the grid's Nyquist frequency, which the linear
-    interpolation between samples turns into kinks that ring the arm's higher modes between the samples. Returns the best iterate's (Z, Y (its simulated markers), info) with info["max_error_m"] (the best),
+    interpolation between samples turns into kinks that ring the arm's higher modes between the samples. A round
+    whose simulation fails (:class:`~softjax.errors.SoftjaxError`: e.g. a learnt schedule drives the model past a
+    limit point) ends the learning with the best iterate so far (``info["failed"]`` says why); a failing first
+    round raises.
+
+    Returns the best iterate's (Z, Y (its simulated markers), info) with info["max_error_m"] (the best),
     info["history_m"] (every iterate's), info["iterations"] (pairs run), info["best"] (its index) and the seconds of
     the feedforward solves and the simulations."""
     targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
@@ -216,12 +222,18 @@ def iterated_feedforward(feedforward, simulate, targets, *, tip_row: int, axes=(
         b, a = butter(2, wn)
         smooth = lambda e: filtfilt(b, a, e, axis=0)  # noqa: E731
     P = targets.copy()
-    best, hist, t_ff, t_sim = None, [], 0.0, 0.0
+    best, hist, t_ff, t_sim, failed = None, [], 0.0, 0.0, None
     for k in range(iterations):
         t0 = time.perf_counter()
         Z, _, _ = feedforward(P)
         t1 = time.perf_counter()
-        Y = np.asarray(simulate(Z), dtype=np.float64)
+        try:
+            Y = np.asarray(simulate(Z), dtype=np.float64)
+        except SoftjaxError as exc:
+            if best is None:
+                raise
+            failed = f"round {k}: {exc}"
+            break
         t2 = time.perf_counter()
         t_ff, t_sim = t_ff + t1 - t0, t_sim + t2 - t1
         if Y.shape[0] != len(targets) or not np.all(np.isfinite(Y)):
@@ -235,5 +247,8 @@ def iterated_feedforward(feedforward, simulate, targets, *, tip_row: int, axes=(
             break  # converged, diverging, or two rounds without a better iterate
         P[:, ax] = P[:, ax] + gain * (e[:, ax] if smooth is None else smooth(e[:, ax]))
     err, k, Z, Y = best
-    return Z, Y, {"max_error_m": err, "history_m": hist, "iterations": len(hist), "best": k,
-                  "feedforward_seconds": t_ff, "simulation_seconds": t_sim, "seconds": t_ff + t_sim}
+    info = {"max_error_m": err, "history_m": hist, "iterations": len(hist), "best": k,
+            "feedforward_seconds": t_ff, "simulation_seconds": t_sim, "seconds": t_ff + t_sim}
+    if failed:
+        info["failed"] = failed
+    return Z, Y, info

@@ -93,6 +93,7 @@ class ScheduledController(SampledFeedback):
     def __getstate__(self):
         d = self.__dict__.copy()
         d.update(reference=None, _z=None, _next=0.0, log_t=[], log_z=[], log_xi=[], log_w=[])
+        d.pop("_feedforward_cache", None)  # run-time schedules keyed by the model object's id
         return d
 
     def weights(self, s) -> np.ndarray:
