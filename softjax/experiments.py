@@ -242,25 +242,25 @@ def _plant(lin, plant, dt, model=None, material=None, mismatch=None):
     raise SoftjaxError(f"unknown plant {plant!r} (linear, nonlinear)")
 
 
-def _iterated_circle_feedforward(lin, ctrl, plant, dt, model, material, mismatch, sim, init, dyn_ff, tg, P,
+def _iterated_circle_feedforward(lin, ctrl, plant, dt, model, material, mismatch, sim, init_model, dyn_ff, tg, P,
                                  duration, period, tip_i):
     """The circle's ``"iterated"`` feedforward: :func:`softjax.control.feedforward.iterated_feedforward` of the
     controller's dynamic feedforward on the controller's full-order model (the plant without its mismatch), from
-    the model's rest equilibrium; cached on the controller per (model, plant kind, dt, reference), so the mismatch
-    study's plants reuse it."""
+    the model's rest equilibrium (``init_model``); cached on the controller per (model, plant kind, dt, reference),
+    so the mismatch study's plants reuse it."""
+    import weakref
+
     from .control.feedforward import iterated_feedforward
 
     key = (id(model), plant, float(dt), None if material is None else tuple(float(x) for x in material),
            hash(np.asarray(tg).tobytes()), hash(np.rint(np.asarray(P) / 1e-9).astype(np.int64).tobytes()))
     cache = ctrl.__dict__.setdefault("_feedforward_cache", {})
-    if key in cache:
-        return cache[key]
-    if mismatch:  # the controller's model: nominal material and damping, its own rest equilibrium
-        msim = _plant(lin, plant, dt, model, material, None)
-        u0 = solve_equilibrium(model, material, np.asarray(lin.z0), np.asarray(msim.g), u0=msim.reference_u).u
-        start = {"u0": u0}
-    else:
-        msim, start = sim, dict(init)
+    hit = cache.get(key)
+    if hit is not None and hit[0]() is model:  # (an id can be reused by a later model once this one is gone)
+        return hit[1]
+    # the controller's model: the plant without its mismatch (nominal material and damping)
+    msim = _plant(lin, plant, dt, model, material, None) if mismatch else sim
+    start = dict(init_model)
     names = list(lin.actuator_names)
     runs = {}
 
@@ -274,7 +274,8 @@ def _iterated_circle_feedforward(lin, ctrl, plant, dt, model, material, mismatch
     # Q-filter at 1.5 Hz: below the arm's first mode (2.0-2.4 Hz), 6x the circle's frequency
     Z, Y, info = iterated_feedforward(dyn_ff, simulate, P, tip_row=tip_i, axes=(0, 1), times=tg, after=period,
                                       lowpass_hz=ITERATED_LOWPASS_HZ)
-    cache[key] = out = (Z, Y, info, runs[id(Z)])
+    out = (Z, Y, info, runs[id(Z)])
+    cache[key] = (weakref.ref(model) if model is not None else (lambda: None), out)  # linear plant: no model
     return out
 
 
@@ -368,7 +369,7 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
             raise SoftjaxError(f"circle: radius {radius} m must be > 0 and centre offset {center_offset} m >= 0")
         z_rest = z0
         y_rest, init = equilibrium_tip(z_rest)
-        y_rest_model = equilibrium_tip(z_rest, "model")[0] if mismatch else y_rest
+        y_rest_model, init_model = equilibrium_tip(z_rest, "model") if mismatch else (y_rest, init)
         rest_tip = y_rest_model[tip_i]
         dirn = curl_direction(lin, z_max=ctrl.z_max)
         c = rest_tip + center_offset * np.array([dirn[0], dirn[1], 0.0])
@@ -396,7 +397,8 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         model_run = None
         if feedforward == "iterated":
             Z, Y, ff_info, model_run = _iterated_circle_feedforward(lin, ctrl, plant, dt, model, material, mismatch,
-                                                                    sim, init, dyn_ff, tg, P, duration, period, tip_i)
+                                                                    sim, init_model, dyn_ff, tg, P, duration, period,
+                                                                    tip_i)
         elif feedforward == "dynamic":
             Z, Y, ff_info = dyn_ff(P)
         elif hasattr(ctrl, "quasi_static"):  # scheduled: the blend of the points' local inverse statics
@@ -413,18 +415,21 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
         sched = PressureSchedule.from_dict(tg, {n: Z[:, i] for i, n in enumerate(names)}, names,
                                            interpolation="linear")
         U = Z - z0[None, :]
-        Xs = ctrl.reference_trajectory(tg, U, Y)  # observer fixed points, x_r's velocity from d/dt of its d_r
-
-        def sampled_reference(t):
-            j = int(np.clip(np.searchsorted(tg, t, side="right") - 1, 0, len(tg) - 2))
-            a = (t - tg[j]) / (tg[j + 1] - tg[j])
-            return (1 - a) * U[j] + a * U[j + 1], (1 - a) * Xs[j] + a * Xs[j + 1]
-
-        reference = sampled_reference
-
         xi0 = ctrl.steady_state(np.zeros(m), y_rest)  # the observer starts from the measured rest
         after = period
-        if model_run is not None:
+        # u_ref at the sample t is the pressure the open loop applies over the step after it, schedule(t + dt)
+        # (the simulators apply a sample's command over the next step)
+        if model_run is None:
+            Xs = ctrl.reference_trajectory(tg, U, Y)  # observer fixed points, x_r's velocity from d/dt of its d_r
+
+            def interp(A, t):
+                j = int(np.clip(np.searchsorted(tg, t, side="right") - 1, 0, len(tg) - 2))
+                a = min((t - tg[j]) / (tg[j + 1] - tg[j]), 1.0)
+                return (1 - a) * A[j] + a * A[j + 1]
+
+            def reference(t):
+                return interp(U, t + dt), interp(Xs, t)
+        else:
             # the reference state: the observer run along the model's own trajectory under the schedule (the
             # pressure z_j = schedule(t_j + dt) the open loop applies over the step after the sample t_j, the
             # model's markers at t_j), so that on a plant equal to the model the closed loop is the open loop
@@ -435,11 +440,9 @@ def run_experiment(lin, ctrl, task: str, plant: str = "linear", *, model=None, m
             Xj = ctrl.observer_trajectory(Zj, Yj, ctrl.steady_state(np.zeros(m), y_rest_model))
             Uj = Zj - z0[None, :]
 
-            def model_reference(t):
+            def reference(t):
                 j = int(np.clip(np.rint(t / h), 0, len(tj) - 1))
                 return Uj[j], Xj[j]
-
-            reference = model_reference
 
     kw = {"d0": init["d0"]} if plant == "linear" else {"u0": init["u0"]}  # start at the plant's own equilibrium
     if valve_time_constant < 0:
