@@ -172,7 +172,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                    ftol: float = 1e-7, bounds: dict | None = None, checkpoint=None, progress: bool = True,
                    compute_std: bool = True, n_modes: int = 16, max_rounds: int | None = None,
                    round_rtol: float | None = None, nonlinear_dt: float | None = None,
-                   surrogate: str = "auto", coarse_start: bool = True) -> FitResult:
+                   surrogate: str = "auto", coarse_start: bool = True,
+                   jacobian_update: str = "broyden") -> FitResult:
     """Fit ``fit`` (subset of alpha, beta, young_modulus) to ``recordings`` (list of :class:`Recording`).
 
     ``initial``: starting values (default: the robot's). ``frame``: "auto" or "fit" (the closed-form optimal rigid
@@ -194,6 +195,11 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     nonlinear simulator's sensitivities; ``surrogate`` "auto" (the reduced model's curvature while a round cuts the
     nonlinear loss by more than 20 %, then the nonlinear model's Gauss-Newton model), "reduced" or "linear";
     ``coarse_start``: the first rounds' simulations at the fit's dt, then (once they stall) at ``nonlinear_dt``.
+    ``jacobian_update``: "broyden" (default: the nonlinear derivative by sensitivities at the first correction
+    point, then Broyden's secant update from each step's plain simulation, carried over to the fine step, and
+    recomputed by sensitivities once near the end, at the first fine-step proposal worth <= 25 in chi^2 or the first
+    rejected fine step, so that the last steps and ``std`` rest on the whole derivative) or "sensitivities" (a
+    simulation with sensitivities at every accepted point: ~3x slower on the arm).
     ``max_rounds`` / ``round_rtol`` default to 4 / 1e-3, for "corrected" to 15 / 1e-4.
     """
     t_start = time.perf_counter()
@@ -217,7 +223,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     round_rtol = (1e-4 if corrected else 1e-3) if round_rtol is None else round_rtol
     sim = Simulation(model, recs, offs, p0, simulator=simulator, dt=dt, integrator=integrator, n_modes=n_modes,
                      max_offset=max_offset, nonlinear_dt=nonlinear_dt, fit=fit, surrogate=surrogate,
-                     coarse_start=coarse_start)
+                     coarse_start=coarse_start, jacobian_update=jacobian_update)
     lap("setup (reduced basis)" if sim.reduced else "setup")
 
     # ---- starting values: E from a coarse grid (when fitted), then frame and offset per recording
@@ -244,8 +250,8 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     objective = WhitenedLoss(problem, sim0)
     descent = Descent(objective, optimizer, learning_rate, objective.L0)
     settings = (tuple(fit), dt, integrator, simulator, frame, str(offs), fit_time_offset, optimizer, tuple(
-        sorted(p0.items())), n_modes if sim.reduced else None) + ((sim.fine_dt, coarse_start, surrogate) if corrected
-                                                                 else ())
+        sorted(p0.items())), n_modes if sim.reduced else None) + (
+        (sim.fine_dt, coarse_start, surrogate, jacobian_update) if corrected else ())
     run = optimize(objective, descent, sim, Stopping(max_iter, gtol, ftol, max_rounds, round_rtol),
                    Checkpoint(checkpoint, signature(recs, settings)), progress=progress, t_start=t_start)
     if run.at_bounds:

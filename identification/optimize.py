@@ -179,6 +179,10 @@ class Stopping:
     round_rtol: float
     trust_radius: float = 1.0  # "corrected": the first trust region, +- in log p
     chi2_tol: float = 0.01  # "corrected": a step worth < 0.1 sigma ends the fit
+    # "corrected" with secant updates: at the fine step the first proposal worth <= refresh_chi2 (a step within
+    # ~5 sigma) or the first rejected step recomputes the derivative at the correction point by sensitivities (the
+    # secant updates know it only along the steps taken: the end game and the reported sigma need it whole)
+    refresh_chi2: float = 25.0
 
 
 def _resume(run: OptimizerRun, saved: dict, sim) -> None:
@@ -307,7 +311,9 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
     entry = {"round": run.round, "iterations": run.it, **{k: cur[k] for k in fit}}
     tr = run.trust
     ref = run.basis_at
-    jac = getattr(sim, "derivatives", "") == "sensitivities"
+    # "broyden": the derivative follows by secant updates, the simulations are plain
+    secant = bool(getattr(sim, "updates_by_secant", False))
+    jac = getattr(sim, "derivatives", "") == "sensitivities" and not secant
     step = max(abs(np.log(cur[k] / ref[k])) for k in fit)
     moved = max(abs(cur[k] / ref[k] - 1) for k in fit)
     pred_dec = tr["loss"] - predicted
@@ -316,6 +322,14 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
     n_total = getattr(problem, "n_total", None)
     chi2 = float(pred_dec * n_total / tr["loss"]) if (n_total and tr["loss"] > 0) else float("inf")
     coarse = bool(getattr(sim, "coarse", False))
+    refresh = secant and not coarse and not sim.secant_refreshed
+    if refresh and chi2 <= stop.refresh_chi2:
+        # near the estimate: the derivative at the correction point by sensitivities, the round repeated there
+        _refresh_jacobian(run, sim, ref, f"proposed step worth chi^2 {chi2:.3g}")
+        run.theta = jnp.asarray(tr["phi"])
+        run.rounds.append(dict(entry, proposed_only=True, predicted_chi2_decrease=chi2, refreshed_jacobian=True,
+                               accepted=False))
+        return _next_round(run, sim, stop)
     if moved <= stop.round_rtol or chi2 <= stop.chi2_tol:
         # the surrogate (exact in value and slope at the correction point) proposes a step worth < sqrt(chi2_tol)
         # sigma, or none: the correction point is the estimate at this step size, no simulation needed
@@ -332,7 +346,8 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
                  run.round, chi2, moved)
         if getattr(sim, "surrogate", "reduced") == "linear":  # the reported model in the reduced form
             sim.surrogate = "reduced"
-            sim.correct_at(ref, sim.nonlinear(ref, jacobian=jac))  # cached: no simulation
+            sim.correct_at(ref, sim.nonlinear(ref, jacobian=jac),  # cached: no simulation
+                           jacobian=sim.J_nl if secant else True)
         run.converged = round_done and not run.at_bounds
         return True
     base = sim.nonlinear(cur, jacobian=jac)  # for the next correction
@@ -350,6 +365,8 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
     if accepted and coarse and act_dec < 0.2 * tr["loss"]:
         # the coarse step's rounds have stalled: the end game at the fine step from the accepted point
         run.basis_at = cur
+        if secant:
+            sim.advance_jacobian(cur, base)
         _refine(run, objective, sim, cur, f"the loss fell by {100 * act_dec / tr['loss']:.3g} %")
         return _next_round(run, sim, stop)
     if accepted:
@@ -360,7 +377,7 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
             sim.surrogate = tr["surrogate"] = "linear"
             log.info("round %d: the loss fell by %.3g %%: the linear (Gauss-Newton) surrogate from here on",
                      run.round, 100 * act_dec / tr["loss"])
-        sim.correct_at(cur, base)
+        sim.correct_at(cur, base, jacobian=sim.secant_jacobian(cur, base) if secant else True)
         if rho > 0.75 and step > 0.9 * tr["radius"]:
             tr["radius"] *= 2.0
         elif rho < 0.25:
@@ -368,12 +385,24 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
         run.basis_at = cur
         tr.update(loss=actual, phi=np.asarray(run.theta))
     else:
+        if refresh:  # the secant derivative misled the step: the whole derivative at the correction point
+            _refresh_jacobian(run, sim, ref, "step rejected")
+        elif secant:  # the rejected step's secant still improves the derivative at the correction point
+            sim.correct_at(ref, sim.nonlinear(ref), jacobian=sim.secant_jacobian(cur, base))
         tr["radius"] = 0.25 * min(tr["radius"], step)
         run.theta = jnp.asarray(tr["phi"])
         if tr["radius"] < stop.round_rtol:
             run.stopped = (f"trust region collapsed (radius {tr['radius']:.2g} in log p): the surrogate "
                            "predicts no decrease the nonlinear model confirms")
     return _next_round(run, sim, stop)
+
+
+def _refresh_jacobian(run: OptimizerRun, sim, ref: dict, why: str) -> None:
+    """Secant updates: the derivative at the correction point ``ref`` recomputed by the nonlinear simulator's
+    sensitivities (once, in the fine step's end game); the secant updates go on from it."""
+    sim.secant_refreshed = True
+    sim.correct_at(ref, jacobian=True)
+    log.info("round %d: %s: the derivative at the correction point by sensitivities", run.round, why)
 
 
 def _next_round(run: OptimizerRun, sim, stop: Stopping) -> bool:
@@ -391,10 +420,14 @@ def _refine(run: OptimizerRun, objective, sim, phys: dict, why: str) -> None:
     point, ``run.basis_at``): one simulation there at the fine step (with sensitivities) becomes the correction,
     the trust region's loss is its loss; with the "auto" surrogate the Gauss-Newton form from here on (the coarse
     rounds' estimate is near the fine one: what is left is the time-step error, mostly in alpha)."""
+    secant = bool(getattr(sim, "updates_by_secant", False))
     sim.refine()
     if getattr(sim, "surrogate_policy", "reduced") == "auto":
         sim.surrogate = "linear"
-    sim.correct_at(phys)
+    if secant:  # the derivative carried over to the fine step (its secant updates go on there): a plain run
+        sim.correct_at(phys, sim.nonlinear(phys), jacobian=sim.J_nl)
+    else:
+        sim.correct_at(phys)
     tr = run.trust
     th = objective.to_theta(run.theta)
     tr["loss"] = float(objective.problem.loss_of_jit(sim.jitted(phys, sim.basis), th))

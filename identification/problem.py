@@ -128,6 +128,10 @@ def marker_positions_at(Y, Yd, times, dt, T):
 
 
 SIMULATORS = ("reduced", "corrected", "linear", "nonlinear")
+#: how the corrected fit's nonlinear derivative follows the correction point: "sensitivities" recomputes it at
+#: every accepted point (a simulation with sensitivities each), "broyden" computes it at the first point only and
+#: updates it by the secant of each accepted step (Broyden's rank-one update; plain simulations from there on)
+JACOBIAN_UPDATES = ("broyden", "sensitivities")
 
 
 class Corrected(NamedTuple):
@@ -168,7 +172,7 @@ class Simulation:
     def __init__(self, model, recs, offsets, p0: dict, *, simulator: str, dt: float, integrator: str,
                  n_modes: int, max_offset: float, nonlinear_dt: float | None = None, fit=PARAMETERS,
                  fd_step: float = 3e-3, derivatives: str = "sensitivities", surrogate: str = "auto",
-                 coarse_start: bool = True):
+                 coarse_start: bool = True, jacobian_update: str = "broyden"):
         if simulator not in SIMULATORS:
             raise SoftjaxError(f"unknown simulator {simulator!r} ({', '.join(SIMULATORS)})")
         self.model = model
@@ -184,6 +188,14 @@ class Simulation:
         if surrogate not in ("auto", "reduced", "linear"):
             raise SoftjaxError(f"unknown surrogate {surrogate!r} (auto, reduced, linear)")
         self.surrogate_policy = surrogate
+        if jacobian_update not in JACOBIAN_UPDATES:
+            raise SoftjaxError(f"unknown jacobian_update {jacobian_update!r} ({', '.join(JACOBIAN_UPDATES)})")
+        self.jacobian_update = jacobian_update
+        # "broyden": the nonlinear model's derivative J_nl at the current correction point, per recording (dY, dYd),
+        # and its outputs there (the secant update's start); None until the first correction
+        self.J_nl = None
+        self._J_at = None
+        self.secant_refreshed = False  # whether the end game's derivative was recomputed (identification.optimize)
         self.surrogate = "linear" if surrogate == "linear" else "reduced"  # the current correction's form
         self.corrected = simulator == "corrected"
         self.reduced = simulator in ("reduced", "corrected")
@@ -268,24 +280,54 @@ class Simulation:
         else:
             self.basis = self.basis_at(phys)
 
-    def correct_at(self, phys: dict, base: list | None = None, *, jacobian: bool = True) -> None:
+    @property
+    def updates_by_secant(self) -> bool:
+        """"corrected": whether the next correction's derivative comes from the secant update (``jacobian_update``
+        "broyden" once a first derivative exists): its steps then need plain nonlinear simulations only."""
+        return self.corrected and self.jacobian_update == "broyden" and self.J_nl is not None
+
+    def secant_jacobian(self, phys: dict, base: list) -> list:
+        """Broyden's update of the current J_nl from the correction point to ``phys`` (its nonlinear simulation
+        ``base``): J + (dy - J dx) dx^T / (dx^T dx), dx the step in log p, dy the change of the markers (and rates)
+        on the step grid; exact along the step, unchanged across it. Between step sizes (the switch to the fine
+        step) the derivative is carried over."""
+        old_phys, old_base, old_dt = self._J_at
+        dx = np.log([phys[k] / old_phys[k] for k in self.fit])
+        if old_dt != self.nonlinear_dt or not np.any(dx):
+            return self.J_nl
+        dx = jnp.asarray(dx)
+        out = []
+        for (Y1, Yd1), (Y0, Yd0), (J, Jd) in zip(base, old_base, self.J_nl):
+            out.append(tuple(A + ((y1 - y0) - A @ dx)[..., None] * dx / (dx @ dx)
+                             for A, y1, y0 in ((J, Y1, Y0), (Jd, Yd1, Yd0))))
+        return out
+
+    def advance_jacobian(self, phys: dict, base: list) -> None:
+        """Move the current derivative to ``phys`` by the secant update (:meth:`secant_jacobian`), without a new
+        correction (the switch to the fine step follows)."""
+        self.J_nl, self._J_at = self.secant_jacobian(phys, base), (phys, base, self.nonlinear_dt)
+
+    def correct_at(self, phys: dict, base: list | None = None, *, jacobian=True) -> None:
         """"corrected": the basis and the nonlinear correction at ``phys`` in the form :attr:`surrogate`: the
         nonlinear simulation ``base`` (:meth:`nonlinear` at ``phys``; simulated when None) and, with ``jacobian``,
         its derivative J_nl in log p (``derivatives``: the nonlinear sensitivities, or forward differences, step
         ``fd_step``); without, the previous derivative is kept (the form unchanged). "reduced": y_red(theta) + c +
         (J_nl - J_red) (log p - log p_k) (J_red by central differences of the reduced model, or forward with the
         nonlinear ones); "linear": y_nl(theta_k) + J_nl (log p - log p_k) (Gauss-Newton, no reduced model). The
-        trust region is kept."""
+        trust region is kept. ``jacobian`` may also be J_nl itself (per recording (dY, dYd), e.g. the secant
+        update's, :meth:`secant_jacobian`)."""
         phys = {k: float(v) for k, v in phys.items()}
         linear = self.surrogate == "linear"
-        if not jacobian and (self.basis.V is None) != linear:
+        given = not isinstance(jacobian, bool)
+        if not given and not jacobian and (self.basis.V is None) != linear:
             raise SoftjaxError("correct_at(jacobian=False) keeps the derivative: the surrogate's form cannot change")
         V = None if linear else self.basis_at(phys).V
-        sens = jacobian and self.derivatives == "sensitivities"
-        base = self.nonlinear(phys, jacobian=sens) if base is None else base
+        sens = given or (jacobian and self.derivatives == "sensitivities")
+        base = self.nonlinear(phys, jacobian=sens and not given) if base is None else base
         red = None if linear else self._reduced_jit(phys, V)
         if sens:
-            J = self.nonlinear_jacobian(phys)
+            J = jacobian if given else self.nonlinear_jacobian(phys)
+            self.J_nl, self._J_at = J, (phys, base, self.nonlinear_dt)
             if not linear:
                 # central differences: the reduced rollout is a custom_vjp (no forward mode), and reverse mode
                 # would need one pass per output; the model is smooth (no iterations): error ~h^2 / 6

@@ -4,6 +4,7 @@ corrected surrogate agrees with the nonlinear model to second order about its co
 nonlinear model's loss gradient against finite differences. A soft hollow cube (297 DOFs) whose cavity is inflated well into its nonlinear range
 keeps these tests fast; the arm's study is scripts/large_motion_identification.py."""
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -82,7 +83,7 @@ def test_corrected_fit_is_unbiased_on_large_motions(cube, large):
         assert abs(corrected.values[k] - v) <= 3 * corrected.std[k], (k, corrected.values[k], corrected.std[k])
     assert abs(corrected.values["young_modulus"] / truth["young_modulus"] - 1) < 0.02
     # the trust-region steps: every accepted one lowered the nonlinear loss; the reduced model's Fisher sigma too
-    losses = [r["nonlinear_loss_mm2"] for r in corrected.rounds if r["accepted"]]
+    losses = [r["nonlinear_loss_mm2"] for r in corrected.rounds if r.get("accepted")]
     assert all(b <= a for a, b in zip(losses, losses[1:]))
     assert set(corrected.std_details) == {"std_fisher_reduced"}
     out = corrected.to_json()
@@ -342,3 +343,85 @@ def test_trust_region_coarse_start_refines():
     run2.theta = np.array([1e-6])
     assert not _end_of_corrected_round(run2, m2, m2, stop, True)
     assert not m2.coarse and not run2.converged and float(run2.theta[0]) == 0.0
+
+
+def test_secant_update_is_exact_along_the_step_and_carried_across_step_sizes():
+    """Broyden's update (``jacobian_update="broyden"``): the updated derivative maps the step onto the change of the
+    outputs exactly, leaves directions across the step unchanged, keeps a linear model's exact derivative, and is
+    carried over unchanged when the step size of the simulations changed (the switch to the fine step)."""
+    import types
+
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((7, 4, 3, 3))  # a linear model y = y0 + A log p on a (T+1, k, 3) grid
+
+    def outputs(lp):
+        return [(jnp.asarray(A @ lp), jnp.asarray(2 * A @ lp))]
+
+    fit = ("alpha", "beta", "young_modulus")
+    p0 = {"alpha": 1.0, "beta": 0.01, "young_modulus": 1e5}
+    lp0 = np.log([p0[k] for k in fit])
+    J_wrong = [(jnp.asarray(A + 0.3 * rng.standard_normal(A.shape)), jnp.asarray(2 * A))]
+    s = types.SimpleNamespace(fit=fit, nonlinear_dt=0.0025, J_nl=J_wrong, _J_at=(p0, outputs(lp0), 0.0025))
+    p1 = {"alpha": 1.5, "beta": 0.008, "young_modulus": 1.1e5}
+    lp1 = np.log([p1[k] for k in fit])
+    dx = lp1 - lp0
+    J1 = Simulation.secant_jacobian(s, p1, outputs(lp1))
+    np.testing.assert_allclose(np.asarray(J1[0][0]) @ dx, A @ dx, rtol=1e-12, atol=1e-12)  # along the step
+    np.testing.assert_allclose(np.asarray(J1[0][1]) @ dx, 2 * A @ dx, rtol=1e-12, atol=1e-12)
+    across = np.cross(dx, [1.0, 0.0, 0.0])
+    np.testing.assert_allclose(np.asarray(J1[0][0]) @ across, np.asarray(J_wrong[0][0]) @ across, atol=1e-12)
+    s.J_nl = [(jnp.asarray(A), jnp.asarray(2 * A))]  # the exact derivative stays exact
+    np.testing.assert_allclose(np.asarray(Simulation.secant_jacobian(s, p1, outputs(lp1))[0][0]), A, atol=1e-12)
+    s.nonlinear_dt = 0.01  # another step size: carried over as it is
+    assert Simulation.secant_jacobian(s, p1, outputs(lp1)) is s.J_nl
+
+
+def test_trust_region_with_secant_updates_needs_plain_simulations_only():
+    """``jacobian_update="broyden"``: after the first correction (with sensitivities) every step is simulated
+    without sensitivities; an accepted step rebuilds the correction there with the secant-updated derivative, a
+    rejected one rebuilds it at the correction point with the rejected step's secant."""
+    from identification.optimize import OptimizerRun, Stopping, _end_of_corrected_round, start_trust_region
+
+    m = _TrustMock()
+    calls = []
+    m.nonlinear = lambda phys, jacobian=False: calls.append(jacobian) or ("nonlinear", phys["young_modulus"])
+    m.secant_jacobian = lambda phys, base: ("secant", phys["young_modulus"])
+    stop = Stopping(max_iter=100, gtol=1e-6, ftol=1e-7, max_rounds=10, round_rtol=1e-4, trust_radius=0.5)
+    run = OptimizerRun(np.array([0.0]), None)
+    m.pred_loss, m.nl_loss[1.0] = 5.0, 4.0
+    start_trust_region(run, m, m, stop)
+    assert m.corrections[-1] == (1.0, False, True)  # the first derivative: the sensitivities
+    m.updates_by_secant, m.J_nl, m.secant_refreshed = True, "J0", True
+    # accepted
+    run.theta, m.pred_loss = np.array([0.3]), 3.0
+    E1 = round(float(np.exp(0.3)), 9)
+    m.nl_loss[E1] = 3.1
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert calls[-1] is False and m.corrections[-1] == (pytest.approx(E1), True, ("secant", pytest.approx(E1)))
+    # rejected: back at E1, its correction rebuilt with the rejected step's secant
+    run.theta, m.pred_loss = np.array([0.6]), 2.0
+    E2 = round(float(np.exp(0.6)), 9)
+    m.nl_loss[E2] = 3.5
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert calls[-1] is False and not run.rounds[-1]["accepted"]
+    assert m.corrections[-1] == (pytest.approx(E1), True, ("secant", pytest.approx(E2)))
+    assert all(c is False for c in calls)
+    # near the estimate (a proposal worth <= refresh_chi2) the derivative is recomputed once, by sensitivities,
+    # at the correction point, and the round repeated from there (the proposal not simulated)
+    m.secant_refreshed, m.n_total = False, 1000
+    n_calls = len(calls)
+    run.theta, m.pred_loss = np.array([0.31]), run.trust["loss"] - 0.05  # chi^2 decrease 1000 * 0.05 / 3.1 = 16
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert m.secant_refreshed and m.corrections[-1] == (pytest.approx(E1), False, True) and len(calls) == n_calls
+    assert float(run.theta[0]) == pytest.approx(0.3) and run.rounds[-1]["refreshed_jacobian"]
+
+
+def test_identify_cli_takes_the_jacobian_update():
+    """``softjax identify --jacobian-update``: broyden (default) or sensitivities; anything else is refused."""
+    from softjax.cli._parser import build_parser
+
+    base = ["identify", "robot.toml", "--markers", "a.c3d", "--pressures", "a.csv", "--model", "corrected"]
+    assert build_parser().parse_args(base).jacobian_update == "broyden"
+    assert build_parser().parse_args(base + ["--jacobian-update", "sensitivities"]).jacobian_update == "sensitivities"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(base + ["--jacobian-update", "secant"])

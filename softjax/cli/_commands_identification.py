@@ -83,6 +83,7 @@ def cmd_identify(args):
     model = FEModel.from_robot(robot)
     res = idn.fit_parameters(model, recs, fit=args.fit, initial=initial, dt=args.dt, simulator=args.model,
                              n_modes=args.n_modes, nonlinear_dt=args.nonlinear_dt, max_rounds=args.max_rounds,
+                             jacobian_update=args.jacobian_update,
                              frame=args.frame, time_offset=offset,
                              fit_time_offset=args.fit_time_offset, optimizer=args.optimizer, max_iter=args.max_iter,
                              checkpoint=args.checkpoint, progress=not args.quiet and not args.json)
