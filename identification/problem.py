@@ -129,8 +129,9 @@ def marker_positions_at(Y, Yd, times, dt, T):
 
 SIMULATORS = ("reduced", "corrected", "linear", "nonlinear")
 #: how the corrected fit's nonlinear derivative follows the correction point: "sensitivities" recomputes it at
-#: every accepted point (a simulation with sensitivities each), "broyden" computes it at the first point only and
-#: updates it by the secant of each accepted step (Broyden's rank-one update; plain simulations from there on)
+#: every accepted point (a simulation with sensitivities each), "broyden" computes it at the first point, updates it
+#: by the secant of each step (Broyden's rank-one update; plain simulations) and recomputes it once near the end
+#: (:mod:`identification.optimize`)
 JACOBIAN_UPDATES = ("broyden", "sensitivities")
 
 
@@ -172,7 +173,7 @@ class Simulation:
     def __init__(self, model, recs, offsets, p0: dict, *, simulator: str, dt: float, integrator: str,
                  n_modes: int, max_offset: float, nonlinear_dt: float | None = None, fit=PARAMETERS,
                  fd_step: float = 3e-3, derivatives: str = "sensitivities", surrogate: str = "auto",
-                 coarse_start: bool = True, jacobian_update: str = "broyden"):
+                 coarse_start: bool = True, jacobian_update: str = "sensitivities"):
         if simulator not in SIMULATORS:
             raise SoftjaxError(f"unknown simulator {simulator!r} ({', '.join(SIMULATORS)})")
         self.model = model

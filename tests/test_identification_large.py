@@ -417,11 +417,11 @@ def test_trust_region_with_secant_updates_needs_plain_simulations_only():
 
 
 def test_identify_cli_takes_the_jacobian_update():
-    """``softjax identify --jacobian-update``: broyden (default) or sensitivities; anything else is refused."""
+    """``softjax identify --jacobian-update``: sensitivities (default) or broyden; anything else is refused."""
     from softjax.cli._parser import build_parser
 
     base = ["identify", "robot.toml", "--markers", "a.c3d", "--pressures", "a.csv", "--model", "corrected"]
-    assert build_parser().parse_args(base).jacobian_update == "broyden"
-    assert build_parser().parse_args(base + ["--jacobian-update", "sensitivities"]).jacobian_update == "sensitivities"
+    assert build_parser().parse_args(base).jacobian_update == "sensitivities"
+    assert build_parser().parse_args(base + ["--jacobian-update", "broyden"]).jacobian_update == "broyden"
     with pytest.raises(SystemExit):
         build_parser().parse_args(base + ["--jacobian-update", "secant"])
