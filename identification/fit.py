@@ -173,7 +173,7 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
                    compute_std: bool = True, n_modes: int = 16, max_rounds: int | None = None,
                    round_rtol: float | None = None, nonlinear_dt: float | None = None,
                    surrogate: str = "auto", coarse_start: bool = True,
-                   jacobian_update: str = "sensitivities") -> FitResult:
+                   jacobian_update: str = "broyden") -> FitResult:
     """Fit ``fit`` (subset of alpha, beta, young_modulus) to ``recordings`` (list of :class:`Recording`).
 
     ``initial``: starting values (default: the robot's). ``frame``: "auto" or "fit" (the closed-form optimal rigid
@@ -195,12 +195,13 @@ def fit_parameters(model, recordings, *, fit=PARAMETERS, initial: dict | None = 
     nonlinear simulator's sensitivities; ``surrogate`` "auto" (the reduced model's curvature while a round cuts the
     nonlinear loss by more than 20 %, then the nonlinear model's Gauss-Newton model), "reduced" or "linear";
     ``coarse_start``: the first rounds' simulations at the fit's dt, then (once they stall) at ``nonlinear_dt``.
-    ``jacobian_update``: "sensitivities" (default: a simulation with sensitivities at every accepted point) or
-    "broyden" (opt-in: the nonlinear derivative by sensitivities at the first correction point, then Broyden's
-    secant update from each step's plain simulation, carried over to the fine step, and recomputed by sensitivities
-    once near the end, at the first fine-step proposal worth <= 25 in chi^2 or the first rejected fine step; 2x
-    faster on the arm's 5 s designed recording at the same estimate, but on reproduce's 2 s demo it did not converge
-    in 15 rounds: docs/large_motion_identification.md).
+    ``jacobian_update``: "broyden" (default: the nonlinear derivative by sensitivities at the first correction
+    point, then Broyden's secant update from each step's plain simulation, carried over to the fine step; recomputed
+    whole by sensitivities before a step to a parameter bound is simulated, after a rejected step or one it
+    mispredicted (rho < 0.25), and once near the end, at the first fine-step proposal worth <= 25 in chi^2) or
+    "sensitivities" (a simulation with sensitivities at every accepted point). Same estimates on the arm's 5 s
+    designed recording and on reproduce's 2 s demo; "broyden" 2x faster on the first, as fast on the second:
+    docs/large_motion_identification.md.
     ``max_rounds`` / ``round_rtol`` default to 4 / 1e-3, for "corrected" to 15 / 1e-4.
     """
     t_start = time.perf_counter()

@@ -322,10 +322,18 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
     n_total = getattr(problem, "n_total", None)
     chi2 = float(pred_dec * n_total / tr["loss"]) if (n_total and tr["loss"] > 0) else float("inf")
     coarse = bool(getattr(sim, "coarse", False))
-    refresh = secant and not coarse and not sim.secant_refreshed
-    if refresh and chi2 <= stop.refresh_chi2:
-        # near the estimate: the derivative at the correction point by sensitivities, the round repeated there
-        _refresh_jacobian(run, sim, ref, f"proposed step worth chi^2 {chi2:.3g}")
+    # secant updates: the derivative at the correction point recomputed whole (by sensitivities, at most once per
+    # correction point) before a proposal is simulated that leans on its unknown directions: one on a parameter
+    # bound, or (once, in the fine step's end game) the first within ~5 sigma; and after a step it mispredicted
+    # (rejected: at the correction point; accepted with rho < 0.25: at the new one)
+    stale = secant and not sim.jacobian_is_fresh(ref)
+    why = ""
+    if stale and run.at_bounds:
+        why = f"proposed step to the bound of {', '.join(run.at_bounds)}"
+    elif stale and not coarse and not sim.secant_refreshed and chi2 <= stop.refresh_chi2:
+        why = f"proposed step worth chi^2 {chi2:.3g}"
+    if why:  # the derivative at the correction point by sensitivities, the round repeated there
+        _refresh_jacobian(run, sim, ref, why)
         run.theta = jnp.asarray(tr["phi"])
         run.rounds.append(dict(entry, proposed_only=True, predicted_chi2_decrease=chi2, refreshed_jacobian=True,
                                accepted=False))
@@ -377,7 +385,14 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
             sim.surrogate = tr["surrogate"] = "linear"
             log.info("round %d: the loss fell by %.3g %%: the linear (Gauss-Newton) surrogate from here on",
                      run.round, 100 * act_dec / tr["loss"])
-        sim.correct_at(cur, base, jacobian=sim.secant_jacobian(cur, base) if secant else True)
+        if secant and rho < 0.25:  # the secant derivative mispredicted the step: the whole one at the new point
+            sim.correct_at(cur, base, jacobian=True)
+            if not sim.coarse:
+                sim.secant_refreshed = True
+            run.rounds[-1]["refreshed_jacobian"] = True
+            log.info("round %d: rho %.3g: the derivative at the new correction point by sensitivities", run.round, rho)
+        else:
+            sim.correct_at(cur, base, jacobian=sim.secant_jacobian(cur, base) if secant else True)
         if rho > 0.75 and step > 0.9 * tr["radius"]:
             tr["radius"] *= 2.0
         elif rho < 0.25:
@@ -385,10 +400,10 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
         run.basis_at = cur
         tr.update(loss=actual, phi=np.asarray(run.theta))
     else:
-        if refresh:  # the secant derivative misled the step: the whole derivative at the correction point
+        if stale:  # the secant derivative misled the step: the whole derivative at the correction point
             _refresh_jacobian(run, sim, ref, "step rejected")
-        elif secant:  # the rejected step's secant still improves the derivative at the correction point
-            sim.correct_at(ref, sim.nonlinear(ref), jacobian=sim.secant_jacobian(cur, base))
+        # (a derivative computed whole at the correction point is kept: within the cut trust region its steps are
+        # right to first order; a secant update along the rejected step would trade that for a long chord)
         tr["radius"] = 0.25 * min(tr["radius"], step)
         run.theta = jnp.asarray(tr["phi"])
         if tr["radius"] < stop.round_rtol:
@@ -399,8 +414,10 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
 
 def _refresh_jacobian(run: OptimizerRun, sim, ref: dict, why: str) -> None:
     """Secant updates: the derivative at the correction point ``ref`` recomputed by the nonlinear simulator's
-    sensitivities (once, in the fine step's end game); the secant updates go on from it."""
-    sim.secant_refreshed = True
+    sensitivities (after a rejected step or before a step to a bound; once in the fine step's end game); the
+    secant updates go on from it."""
+    if not sim.coarse:
+        sim.secant_refreshed = True
     sim.correct_at(ref, jacobian=True)
     log.info("round %d: %s: the derivative at the correction point by sensitivities", run.round, why)
 

@@ -173,7 +173,7 @@ class Simulation:
     def __init__(self, model, recs, offsets, p0: dict, *, simulator: str, dt: float, integrator: str,
                  n_modes: int, max_offset: float, nonlinear_dt: float | None = None, fit=PARAMETERS,
                  fd_step: float = 3e-3, derivatives: str = "sensitivities", surrogate: str = "auto",
-                 coarse_start: bool = True, jacobian_update: str = "sensitivities"):
+                 coarse_start: bool = True, jacobian_update: str = "broyden"):
         if simulator not in SIMULATORS:
             raise SoftjaxError(f"unknown simulator {simulator!r} ({', '.join(SIMULATORS)})")
         self.model = model
@@ -197,6 +197,7 @@ class Simulation:
         self.J_nl = None
         self._J_at = None
         self.secant_refreshed = False  # whether the end game's derivative was recomputed (identification.optimize)
+        self._J_fresh = None  # (parameters, step) where J_nl was last computed whole (sensitivities / differences)
         self.surrogate = "linear" if surrogate == "linear" else "reduced"  # the current correction's form
         self.corrected = simulator == "corrected"
         self.reduced = simulator in ("reduced", "corrected")
@@ -303,10 +304,17 @@ class Simulation:
                              for A, y1, y0 in ((J, Y1, Y0), (Jd, Yd1, Yd0))))
         return out
 
+    def jacobian_is_fresh(self, phys: dict) -> bool:
+        """Whether the current J_nl was computed whole (sensitivities, not a secant update) at ``phys`` and the
+        current step."""
+        key = (tuple(float(phys[k]) for k in self.fit), self.nonlinear_dt)
+        return self._J_fresh == key
+
     def advance_jacobian(self, phys: dict, base: list) -> None:
         """Move the current derivative to ``phys`` by the secant update (:meth:`secant_jacobian`), without a new
         correction (the switch to the fine step follows)."""
         self.J_nl, self._J_at = self.secant_jacobian(phys, base), (phys, base, self.nonlinear_dt)
+        self._J_fresh = None
 
     def correct_at(self, phys: dict, base: list | None = None, *, jacobian=True) -> None:
         """"corrected": the basis and the nonlinear correction at ``phys`` in the form :attr:`surrogate`: the
@@ -329,6 +337,7 @@ class Simulation:
         if sens:
             J = jacobian if given else self.nonlinear_jacobian(phys)
             self.J_nl, self._J_at = J, (phys, base, self.nonlinear_dt)
+            self._J_fresh = None if given else (tuple(phys[k] for k in self.fit), self.nonlinear_dt)
             if not linear:
                 # central differences: the reduced rollout is a custom_vjp (no forward mode), and reverse mode
                 # would need one pass per output; the model is smooth (no iterations): error ~h^2 / 6

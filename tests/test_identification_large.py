@@ -228,6 +228,11 @@ class _TrustMock:
 
     def correct_at(self, phys, base=None, jacobian=True):
         self.corrections.append((phys["young_modulus"], base is not None, jacobian))
+        if not (jacobian is False):  # a given derivative (the secant's) is not a whole one
+            self.fresh = phys["young_modulus"] if jacobian is True else None
+
+    def jacobian_is_fresh(self, phys):
+        return getattr(self, "fresh", None) == phys["young_modulus"]
 
     # objective
     @property
@@ -244,7 +249,7 @@ class _TrustMock:
         return {"young_modulus": float(np.exp(phi[0]))}
 
     def at_bounds(self, phi):
-        return []
+        return list(getattr(self, "bounds_hit", []))
 
 
 def test_trust_region_steps_accept_reject_and_converge():
@@ -378,8 +383,10 @@ def test_secant_update_is_exact_along_the_step_and_carried_across_step_sizes():
 
 def test_trust_region_with_secant_updates_needs_plain_simulations_only():
     """``jacobian_update="broyden"``: after the first correction (with sensitivities) every step is simulated
-    without sensitivities; an accepted step rebuilds the correction there with the secant-updated derivative, a
-    rejected one rebuilds it at the correction point with the rejected step's secant."""
+    without sensitivities and an accepted step rebuilds the correction there with the secant-updated derivative;
+    the derivative is recomputed whole (sensitivities) at the correction point after a rejected step, before a
+    step to a parameter bound is simulated, and once near the estimate at the fine step -- at most once per
+    correction point (a whole derivative is kept through further rejections)."""
     from identification.optimize import OptimizerRun, Stopping, _end_of_corrected_round, start_trust_region
 
     m = _TrustMock()
@@ -390,38 +397,74 @@ def test_trust_region_with_secant_updates_needs_plain_simulations_only():
     run = OptimizerRun(np.array([0.0]), None)
     m.pred_loss, m.nl_loss[1.0] = 5.0, 4.0
     start_trust_region(run, m, m, stop)
-    assert m.corrections[-1] == (1.0, False, True)  # the first derivative: the sensitivities
+    assert m.corrections[-1] == (1.0, False, True) and m.jacobian_is_fresh({"young_modulus": 1.0})
     m.updates_by_secant, m.J_nl, m.secant_refreshed = True, "J0", True
-    # accepted
+    # accepted: the correction there with the secant update (not a whole derivative)
     run.theta, m.pred_loss = np.array([0.3]), 3.0
     E1 = round(float(np.exp(0.3)), 9)
     m.nl_loss[E1] = 3.1
     assert not _end_of_corrected_round(run, m, m, stop, True)
     assert calls[-1] is False and m.corrections[-1] == (pytest.approx(E1), True, ("secant", pytest.approx(E1)))
-    # rejected: back at E1, its correction rebuilt with the rejected step's secant
+    assert not m.jacobian_is_fresh({"young_modulus": float(np.exp(0.3))})
+    # rejected: back at E1, the derivative there recomputed whole, the radius cut
     run.theta, m.pred_loss = np.array([0.6]), 2.0
-    E2 = round(float(np.exp(0.6)), 9)
-    m.nl_loss[E2] = 3.5
+    m.nl_loss[round(float(np.exp(0.6)), 9)] = 3.5
     assert not _end_of_corrected_round(run, m, m, stop, True)
-    assert calls[-1] is False and not run.rounds[-1]["accepted"]
-    assert m.corrections[-1] == (pytest.approx(E1), True, ("secant", pytest.approx(E2)))
+    assert calls[-1] is False and not run.rounds[-1]["accepted"] and run.trust["radius"] == pytest.approx(0.075)
+    assert m.corrections[-1] == (pytest.approx(E1), False, True) and m.jacobian_is_fresh({"young_modulus": float(np.exp(0.3))})
     assert all(c is False for c in calls)
-    # near the estimate (a proposal worth <= refresh_chi2) the derivative is recomputed once, by sensitivities,
-    # at the correction point, and the round repeated from there (the proposal not simulated)
+    # rejected again: that whole derivative is kept (no new correction), the radius cut again
+    n_corr = len(m.corrections)
+    run.theta, m.pred_loss = np.array([0.37]), 2.5
+    m.nl_loss[round(float(np.exp(0.37)), 9)] = 3.2
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert len(m.corrections) == n_corr and not run.rounds[-1]["accepted"]
+    # accepted (secant again), then a proposal on a parameter bound: the derivative recomputed first, the round
+    # repeated without simulating the proposal; with the whole derivative the same proposal is simulated
+    run.theta, m.pred_loss = np.array([0.31]), 3.0
+    E3 = round(float(np.exp(0.31)), 9)
+    m.nl_loss[E3] = 3.05
+    assert not _end_of_corrected_round(run, m, m, stop, True) and run.rounds[-1]["accepted"]
+    n_calls, m.bounds_hit = len(calls), ["young_modulus"]
+    run.theta, m.pred_loss = np.array([0.32]), 2.9
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert len(calls) == n_calls and m.corrections[-1] == (pytest.approx(E3), False, True)
+    assert run.rounds[-1]["refreshed_jacobian"] and float(run.theta[0]) == pytest.approx(0.31)
+    m.nl_loss[round(float(np.exp(0.32)), 9)] = 3.0
+    run.theta = np.array([0.32])
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert len(calls) == n_calls + 1 and run.rounds[-1]["accepted"]
+    m.bounds_hit = []
+    # accepted but mispredicted (rho = 0.05 / 0.5 = 0.1 < 0.25): the whole derivative at the new point (simulated
+    # again with sensitivities), not the secant update
+    E5 = round(float(np.exp(0.33)), 9)
+    run.theta, m.pred_loss = np.array([0.33]), 2.5
+    m.nl_loss[E5] = 2.95
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert run.rounds[-1]["accepted"] and run.rounds[-1]["refreshed_jacobian"]
+    assert m.corrections[-1] == (pytest.approx(E5), True, True) and m.jacobian_is_fresh({"young_modulus": float(np.exp(0.33))})
+    m.secant_refreshed = True
+    run.theta, m.pred_loss = np.array([0.32]), 2.94  # back, as predicted: the secant update again
+    E4 = round(float(np.exp(0.32)), 9)
+    m.nl_loss[E4] = 2.94
+    assert not _end_of_corrected_round(run, m, m, stop, True)
+    assert m.corrections[-1] == (pytest.approx(E4), True, ("secant", pytest.approx(E4)))
+    # near the estimate at the fine step (a proposal worth <= refresh_chi2) the derivative is recomputed once, by
+    # sensitivities, at the correction point, and the round repeated from there (the proposal not simulated)
     m.secant_refreshed, m.n_total = False, 1000
     n_calls = len(calls)
-    run.theta, m.pred_loss = np.array([0.31]), run.trust["loss"] - 0.05  # chi^2 decrease 1000 * 0.05 / 3.1 = 16
+    run.theta, m.pred_loss = np.array([0.321]), run.trust["loss"] - 0.05  # chi^2 decrease 1000 * 0.05 / 2.94 = 17
     assert not _end_of_corrected_round(run, m, m, stop, True)
-    assert m.secant_refreshed and m.corrections[-1] == (pytest.approx(E1), False, True) and len(calls) == n_calls
-    assert float(run.theta[0]) == pytest.approx(0.3) and run.rounds[-1]["refreshed_jacobian"]
+    assert m.secant_refreshed and m.corrections[-1] == (pytest.approx(E4), False, True) and len(calls) == n_calls
+    assert float(run.theta[0]) == pytest.approx(0.32) and run.rounds[-1]["refreshed_jacobian"]
 
 
 def test_identify_cli_takes_the_jacobian_update():
-    """``softjax identify --jacobian-update``: sensitivities (default) or broyden; anything else is refused."""
+    """``softjax identify --jacobian-update``: broyden (default) or sensitivities; anything else is refused."""
     from softjax.cli._parser import build_parser
 
     base = ["identify", "robot.toml", "--markers", "a.c3d", "--pressures", "a.csv", "--model", "corrected"]
-    assert build_parser().parse_args(base).jacobian_update == "sensitivities"
-    assert build_parser().parse_args(base + ["--jacobian-update", "broyden"]).jacobian_update == "broyden"
+    assert build_parser().parse_args(base).jacobian_update == "broyden"
+    assert build_parser().parse_args(base + ["--jacobian-update", "sensitivities"]).jacobian_update == "sensitivities"
     with pytest.raises(SystemExit):
         build_parser().parse_args(base + ["--jacobian-update", "secant"])

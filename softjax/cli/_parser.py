@@ -210,11 +210,11 @@ def _add_identification_commands(sub) -> None:
                    help="modes in the reduced basis (with --model reduced|corrected)")
     s.add_argument("--nonlinear-dt", type=float, default=None,
                    help="step of the nonlinear simulations of --model corrected, s (default dt / 4)")
-    s.add_argument("--jacobian-update", default="sensitivities", choices=["sensitivities", "broyden"],
-                   help="--model corrected: the nonlinear derivative by sensitivities at every accepted step "
-                        "(default), or by sensitivities at the start and once near the end with secant (Broyden) "
-                        "updates from plain simulations between (faster, less robust: "
-                        "docs/large_motion_identification.md)")
+    s.add_argument("--jacobian-update", default="broyden", choices=["sensitivities", "broyden"],
+                   help="--model corrected: the nonlinear derivative by secant (Broyden) updates from plain "
+                        "simulations, recomputed by sensitivities at the start, after mispredicted steps, before "
+                        "steps to a bound and once near the end (default); or by sensitivities at every accepted "
+                        "step (docs/large_motion_identification.md)")
     s.add_argument("--max-rounds", type=int, default=None,
                    help="basis (and correction) rounds at most (default 4; 15 trust-region steps with --model corrected)")
     s.add_argument("--frame", default="auto", choices=["auto", "fit", "fixed"],

@@ -352,7 +352,8 @@ def _identification(m) -> list:
         "the pressure log's clock offset, as a real session. The motion is large (markers move by up to "
         + (f"{idr['recording']['max_marker_excursion_m'] * 1e3:.0f} mm" if "recording" in idr else "tens of mm")
         + "), where the linearization about rest is biased: the corrected fit (`--model corrected`: trust-region "
-        "rounds on the nonlinear model with its tangent-linear sensitivities, from the nominal TOML values) "
+        "rounds on the nonlinear model, its derivative by tangent-linear sensitivities and secant updates between "
+        "them, from the nominal TOML values) "
         "estimates alpha, beta and E together with the frame and the clock offset; its std is the nonlinear "
         "model's Fisher sigma.",
         "", "| | nominal (start) | hidden truth | identified ± std | error / std |", "|---|---|---|---|---|",
