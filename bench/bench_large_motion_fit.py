@@ -1,5 +1,6 @@
-"""The corrected (nonlinear) fit on a large-motion recording (issue 18): its derivative by sensitivities at every
-accepted step vs secant (Broyden) updates with one refresh near the end, one after the other in one run.
+"""The corrected (nonlinear) fit on a large-motion recording (issue 18): its derivative by secant (Broyden) updates
+with refreshes by sensitivities (the default) vs sensitivities at every accepted step, one after the other in one
+run.
 
     python bench/bench_large_motion_fit.py [--mesh coarse|paper] [--duration 5] [--updates broyden,sensitivities]
                                            [--out DIR]
