@@ -386,11 +386,8 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
             log.info("round %d: the loss fell by %.3g %%: the linear (Gauss-Newton) surrogate from here on",
                      run.round, 100 * act_dec / tr["loss"])
         if secant and rho < 0.25:  # the secant derivative mispredicted the step: the whole one at the new point
-            sim.correct_at(cur, base, jacobian=True)
-            if not sim.coarse:
-                sim.secant_refreshed = True
+            _refresh_jacobian(run, sim, cur, f"rho {rho:.3g}", base)
             run.rounds[-1]["refreshed_jacobian"] = True
-            log.info("round %d: rho %.3g: the derivative at the new correction point by sensitivities", run.round, rho)
         else:
             sim.correct_at(cur, base, jacobian=sim.secant_jacobian(cur, base) if secant else True)
         if rho > 0.75 and step > 0.9 * tr["radius"]:
@@ -412,13 +409,14 @@ def _end_of_corrected_round(run: OptimizerRun, objective, sim, stop: Stopping, r
     return _next_round(run, sim, stop)
 
 
-def _refresh_jacobian(run: OptimizerRun, sim, ref: dict, why: str) -> None:
-    """Secant updates: the derivative at the correction point ``ref`` recomputed by the nonlinear simulator's
-    sensitivities (after a rejected step or before a step to a bound; once in the fine step's end game); the
-    secant updates go on from it."""
+def _refresh_jacobian(run: OptimizerRun, sim, phys: dict, why: str, base=None) -> None:
+    """Secant updates: the correction at ``phys`` (its plain simulation ``base``, if there is one) rebuilt with the
+    derivative recomputed whole by the nonlinear simulator's sensitivities (before a step to a bound, after a
+    rejected or mispredicted step, once in the fine step's end game); the secant updates go on from it. At the fine
+    step this is the end game's refresh (``sim.secant_refreshed``)."""
     if not sim.coarse:
         sim.secant_refreshed = True
-    sim.correct_at(ref, jacobian=True)
+    sim.correct_at(phys, base, jacobian=True)
     log.info("round %d: %s: the derivative at the correction point by sensitivities", run.round, why)
 
 

@@ -197,7 +197,7 @@ class Simulation:
         self.J_nl = None
         self._J_at = None
         self.secant_refreshed = False  # whether the end game's derivative was recomputed (identification.optimize)
-        self._J_fresh = None  # (parameters, step) where J_nl was last computed whole (sensitivities / differences)
+        self._J_fresh = None  # (parameters, step) where J_nl was last computed by sensitivities (not a secant update)
         self.surrogate = "linear" if surrogate == "linear" else "reduced"  # the current correction's form
         self.corrected = simulator == "corrected"
         self.reduced = simulator in ("reduced", "corrected")

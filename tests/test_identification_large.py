@@ -190,6 +190,12 @@ def test_corrected_surrogate_is_first_order_in_the_parameters(cube):
     sim.surrogate = "linear"
     sim.correct_at(p0)
     assert sim.basis.V is None
+    # the derivative's provenance (the secant updates' refresh rules): whole by sensitivities at p0 and this step;
+    # not at another point, another step, or once a given (secant) derivative replaced it
+    assert sim.jacobian_is_fresh(p0) and not sim.jacobian_is_fresh(dict(p0, alpha=2.1))
+    sim.nonlinear_dt, dt_fine = DT, sim.nonlinear_dt
+    assert not sim.jacobian_is_fresh(p0)
+    sim.nonlinear_dt = dt_fine
     np.testing.assert_allclose(np.asarray(sim.jitted(p0, sim.basis)[0][0]), np.asarray(Y_nl), atol=1e-12)
     errl = []
     for delta in (0.1, 0.05):
@@ -197,6 +203,8 @@ def test_corrected_surrogate_is_first_order_in_the_parameters(cube):
         errl.append(np.abs(np.asarray(sim.jitted(ph, sim.basis)[0][0]) - np.asarray(sim.nonlinear(ph)[0][0])).max())
     print(f"linear surrogate error / motion at delta 0.1, 0.05: {errl[0] / motion:.2e}, {errl[1] / motion:.2e}")
     assert errl[0] / errl[1] > 3.0
+    sim.correct_at(p0, sim.nonlinear(p0), jacobian=sim.J_nl)
+    assert not sim.jacobian_is_fresh(p0)
     with pytest.raises(sj.SoftjaxError, match="form"):
         sim.surrogate = "reduced"
         sim.correct_at(p0, jacobian=False)
