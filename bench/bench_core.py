@@ -25,7 +25,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import softjax as sj  # noqa: E402
-from softjax.fem import _tet_hessian, lame  # noqa: E402
+from softjax.fem import _element_hessians, _tet_hessian, lame  # noqa: E402
 from softjax.linalg import SparseSolver  # noqa: E402
 
 
@@ -71,10 +71,14 @@ def bench_arm(mesh: str, repeat: int, element: str = "P1", pressure_gain: float 
     u = jnp.asarray(sj.solve_equilibrium(model).u)
     res["first_equilibrium_s"] = time.perf_counter() - t
     cells = model.mesh.element_nodes
+    mu, lam = lame(mat.young_modulus, mat.poisson_ratio)
     xe = model.positions_flat(u)[jnp.asarray((3 * cells[:, :, None] + np.arange(3)).reshape(len(cells), -1))]
     grads, wdet = jnp.asarray(model.shape_gradients), jnp.asarray(model.quadrature_weights)
-    mu, lam = lame(mat.young_modulus, mat.poisson_ratio)
-    hess = jax.jit(lambda x: _tet_hessian(x, grads, wdet, mu, lam))
+    if cells.shape[1] == 4:  # P1's kernel: structure of arrays, (3 nodes, E) positions
+        xe, grads, wdet = xe.T, jnp.transpose(grads, (1, 2, 3, 0)), wdet.T
+        hess = jax.jit(lambda x: _element_hessians(x, grads, wdet, mu, lam))
+    else:
+        hess = jax.jit(lambda x: _tet_hessian(x, grads, wdet, mu, lam))
     hess(xe).block_until_ready()
     res["force_s"] = median_time(lambda: model.residual(u, mat, z, g), repeat)
     res["element_hessians_s"] = median_time(lambda: hess(xe), repeat)

@@ -46,24 +46,66 @@ def lame(E, nu):
     return mu, lam
 
 
-def neo_hookean_density(F, mu, lam):
-    """Psi(F) = mu/2 (I1 - 3) - mu ln J + lam/2 (ln J)^2; +inf for J <= 0 (inverted)."""
-    J = jnp.linalg.det(F)
+def _neo_hookean(I1, J, mu, lam):
+    """Psi from the invariants I1 = tr(F^T F) and J = det F; +inf for J <= 0 (inverted). Elementwise."""
     ok = J > 0
     logJ = jnp.log(jnp.where(ok, J, 1.0))
-    I1 = jnp.sum(F * F)
     psi = 0.5 * mu * (I1 - 3.0) - mu * logJ + 0.5 * lam * logJ**2
     return jnp.where(ok, psi, jnp.inf)
 
 
+def neo_hookean_density(F, mu, lam):
+    """Psi(F) = mu/2 (I1 - 3) - mu ln J + lam/2 (ln J)^2; +inf for J <= 0 (inverted)."""
+    return _neo_hookean(jnp.sum(F * F), jnp.linalg.det(F), mu, lam)
+
+
 def _element_energy(xe, grads, wdet, mu, lam):
     """Energy of one element: sum_q w_q |J_q| Psi(F_q), F_q = sum_a x_a (x) dN_a/dX (q); xe is flat (3 nodes,).
+    The P2 kernel (mapped over the elements) and the reference form of :func:`_element_energies` (P1's).
 
     Positions are taken relative to the first node (sum_a dN_a/dX = 0), which keeps F accurate to round-off."""
     x = xe.reshape(-1, 3)
     x = x - x[0]
     F = jnp.einsum("ai,qaj->qij", x, grads)
     return jnp.dot(wdet, jax.vmap(neo_hookean_density, in_axes=(0, None, None))(F, mu, lam))
+
+
+def _element_energies(xT, gT, wT, mu, lam):
+    """The energy of every element at once, (E,): sum_q w_q |J_q| Psi(F_q), laid out as structure of arrays.
+
+    xT (3 nodes, E): element node positions, node-major rows; gT (Q, nodes, 3, E): dN_a/dX_j at the quadrature
+    points; wT (Q, E): weights w_q |J_q|. Every scalar of F, J and Psi is one E-vector, so XLA's elementwise
+    loops vectorize over the elements (on CPU ~3x faster for the force and the element Hessians than
+    :func:`_element_energy` mapped over (E, 3, 3) blocks). The rows come from ``lax.split``, whose transpose is
+    one concatenate (slices would transpose into one zero-padded array per row). Positions relative to the
+    first node, as in :func:`_element_energy`. Used for P1: for P2 (10 nodes x 4 points) the unrolled
+    expressions no longer fuse, and the mapped form is faster (arm_coarse: element Hessians 0.4 s vs 2.0 s)."""
+    nodes = gT.shape[1]
+    rows = jax.lax.split(xT, [1] * xT.shape[0], axis=0)
+    x = [[rows[3 * a + i][0] - rows[i][0] for i in range(3)] for a in range(1, nodes)]
+    g = [[[gT[q, a, j] for j in range(3)] for a in range(1, nodes)] for q in range(gT.shape[0])]
+    total = 0.0
+    for q in range(gT.shape[0]):
+        F = [[sum(x[a][i] * g[q][a][j] for a in range(nodes - 1)) for j in range(3)] for i in range(3)]
+        J = (F[0][0] * (F[1][1] * F[2][2] - F[1][2] * F[2][1]) - F[0][1] * (F[1][0] * F[2][2] - F[1][2] * F[2][0])
+             + F[0][2] * (F[1][0] * F[2][1] - F[1][1] * F[2][0]))
+        I1 = sum(F[i][j] * F[i][j] for i in range(3) for j in range(3))
+        total = total + wT[q] * _neo_hookean(I1, J, mu, lam)
+    return total
+
+
+def _element_hessians(xT, gT, wT, mu, lam):
+    """Per-element Hessians of :func:`_element_energies`, (E, 3 nodes, 3 nodes), symmetrized. The elements are
+    decoupled in xT, so one forward-over-reverse product with direction e_k in every element gives column k of
+    all of them (3 nodes products in all, each about the cost of one force evaluation)."""
+    k, n_el = xT.shape
+    grad = jax.grad(lambda x: jnp.sum(_element_energies(x, gT, wT, mu, lam)))
+    cols = jax.vmap(lambda v: jax.jvp(grad, (xT,), (v,))[1])(jnp.broadcast_to(jnp.eye(k)[:, :, None], (k, k, n_el)))
+    h = jnp.transpose(cols, (2, 1, 0))  # h[e, i, k] = d^2 Pi_e / dx_i dx_k
+    return 0.5 * (h + jnp.swapaxes(h, 1, 2))
+
+
+_tet_hessian = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, None, None))
 
 
 def _tri_volume(xt):
@@ -89,9 +131,6 @@ def _surface_volume_function(elem):
         return jnp.dot(wq, jnp.einsum("qi,qi->q", xq, jnp.cross(a, b)))
 
     return volume
-
-
-_tet_hessian = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, None, None))
 
 
 def _project_psd(h):
@@ -315,6 +354,13 @@ class FEModel:
         tri_dofs_j = jnp.asarray(tri_dofs)
         grads = jnp.asarray(self.shape_gradients)
         wdet = jnp.asarray(self.quadrature_weights)
+        # P1: the element kernels as structure of arrays (arm_coarse on 2 cores: energy and force 1.5 vs 4.5 ms,
+        # tangent 31 vs 53 ms): (Q, nodes, 3, E) gradients, (Q, E) weights, (3 nodes, E) DOFs. P2: mapped over
+        # the elements.
+        soa = tets.shape[1] == 4
+        grads_T = jnp.asarray(np.ascontiguousarray(np.transpose(self.shape_gradients, (1, 2, 3, 0))))
+        wdet_T = jnp.asarray(np.ascontiguousarray(self.quadrature_weights.T))
+        tet_dofs_T = jnp.asarray(np.ascontiguousarray(tet_dofs.T))
         owner = jnp.asarray(self._tri_owner)
         gains = jnp.asarray(self.cavity_gains)
         node_vol = jnp.asarray(self._node_volume)
@@ -334,6 +380,8 @@ class FEModel:
 
         def internal_energy(u, material):
             mu, lam = lame(material.young_modulus, material.poisson_ratio)
+            if soa:
+                return jnp.sum(_element_energies(positions_flat(u)[tet_dofs_T], grads_T, wdet_T, mu, lam))
             xe = positions_flat(u)[tet_dofs_j]
             return jnp.sum(jax.vmap(_element_energy, in_axes=(0, 0, 0, None, None))(xe, grads, wdet, mu, lam))
 
@@ -364,8 +412,10 @@ class FEModel:
 
         def _hess_values(u, material, z, project):
             mu, lam = lame(material.young_modulus, material.poisson_ratio)
-            xe = positions_flat(u)[tet_dofs_j]
-            he = _tet_hessian(xe, grads, wdet, mu, lam)
+            if soa:
+                he = _element_hessians(positions_flat(u)[tet_dofs_T], grads_T, wdet_T, mu, lam)
+            else:
+                he = _tet_hessian(positions_flat(u)[tet_dofs_j], grads, wdet, mu, lam)
             if project:
                 he = _project_psd(he)
             vals = [he.reshape(-1)]

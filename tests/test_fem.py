@@ -167,3 +167,34 @@ def test_cavity_gain_scales_the_pressure_load_consistently():
     assert abs(K2 - K1).max() <= 1e-9 * abs(K1).max()
     with pytest.raises(ValueError, match="cavity_gains"):
         sj.FEModel(mesh, fixed_nodes=fixed, cavities={"c": "cavity"}, cavity_gains=[0.0])
+
+
+def test_vectorized_element_kernels_match_the_one_element_form():
+    """P1's structure-of-arrays energies and Hessians (all elements at once) equal the one-element reference form
+    (matrices, ``jax.hessian``; P2's kernel) at a large random deformation, and an inverted element gets +inf
+    energy and zero force in both."""
+    from softjax.fem import _element_energies, _element_energy, _element_hessians
+
+    model = sj.FEModel(box_mesh(3, 2, 2, size=(0.03, 0.02, 0.02)))
+    rng = np.random.default_rng(5)
+    u = jnp.asarray(2e-3 * rng.standard_normal(model.n))
+    cells = model.mesh.element_nodes
+    dofs = (3 * cells[:, :, None] + np.arange(3)).reshape(len(cells), -1)
+    xe = model.positions_flat(u)[jnp.asarray(dofs)]
+    xe = xe.at[0].set(xe[0].reshape(-1, 3)[jnp.asarray([1, 0] + list(range(2, cells.shape[1])))].reshape(-1))
+    grads, wdet = jnp.asarray(model.shape_gradients), jnp.asarray(model.quadrature_weights)
+    gT, wT = jnp.transpose(grads, (1, 2, 3, 0)), wdet.T
+    mu, lam = sj.lame(MAT.young_modulus, MAT.poisson_ratio)
+    ref = jax.vmap(_element_energy, in_axes=(0, 0, 0, None, None))(xe, grads, wdet, mu, lam)
+    got = _element_energies(xe.T, gT, wT, mu, lam)
+    assert np.isinf(ref[0]) and np.isinf(got[0])  # the first element swapped two nodes: inverted
+    np.testing.assert_allclose(got[1:], ref[1:], rtol=1e-12)
+    f_ref = jax.vmap(jax.grad(_element_energy), in_axes=(0, 0, 0, None, None))(xe, grads, wdet, mu, lam)
+    f_got = jax.grad(lambda x: jnp.sum(_element_energies(x, gT, wT, mu, lam)[1:]))(xe.T).T
+    np.testing.assert_allclose(f_got[1:], f_ref[1:], rtol=1e-10, atol=1e-12 * float(jnp.abs(f_ref[1:]).max()))
+    assert not np.any(jax.grad(lambda x: _element_energies(x, gT, wT, mu, lam)[0])(xe.T))  # where's branch: 0
+    h_ref = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, None, None))(xe, grads, wdet, mu, lam)
+    h_got = _element_hessians(xe.T, gT, wT, mu, lam)
+    scale = float(jnp.abs(h_ref[1:]).max())
+    np.testing.assert_allclose(h_got[1:], h_ref[1:], rtol=1e-9, atol=1e-12 * scale)
+    assert np.array_equal(h_got, np.swapaxes(h_got, 1, 2))  # symmetric to the bit
