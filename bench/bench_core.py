@@ -115,6 +115,23 @@ def bench_arm(mesh: str, repeat: int, element: str = "P1", pressure_gain: float 
         its = eq.iterations
     res["equilibrium_gravity_s"] = statistics.median(ts)
     res["equilibrium_gravity_iterations"] = its
+    if cells.shape[1] == 4:  # baseline in the same run: P1 with the per-element (vmap) kernels, same mesh and state
+        from softjax import fem
+
+        fem._SOA_NODES, keep = (), fem._SOA_NODES
+        try:
+            base = sj.FEModel.from_robot(robot)
+        finally:
+            fem._SOA_NODES = keep
+        jax.block_until_ready(base.energy_and_residual(u, mat, z, g))
+        jax.block_until_ready(base.tangent_values(u, mat, z))
+        for key, fn in (("energy_and_force", lambda m: m.energy_and_residual(u, mat, z, g)),
+                        ("tangent_total", lambda m: m.tangent_values(u, mat, z))):
+            for _ in range(2):  # alternate the two (this VM's speed drifts within minutes)
+                for tag, m in (("per_element", base), ("soa", model)):
+                    res.setdefault(f"{key}_{tag}_s", []).append(median_time(lambda: fn(m), repeat))
+        for k in [k for k in res if k.endswith(("_per_element_s", "_soa_s"))]:
+            res[k] = min(res[k])
     return res
 
 
@@ -172,8 +189,10 @@ def main():
     print()
     print(f"arm_{a.mesh}: {arm['tets']} tets, {arm['free_dofs']} free DOFs")
     for k in ("force_s", "element_hessians_s", "assembly_s", "tangent_total_s", "factorization_s", "solve_s", "newton_iteration_s",
-              "equilibrium_gravity_s", "jit_compile_s"):
-        print(f"  {k:28s} {arm[k]:9.4f}")
+              "equilibrium_gravity_s", "jit_compile_s", "energy_and_force_per_element_s", "energy_and_force_soa_s",
+              "tangent_total_per_element_s", "tangent_total_soa_s"):
+        if k in arm:
+            print(f"  {k:32s} {arm[k]:9.4f}")
     if "skfem_s" in cant:
         print(f"cantilever {cant['tets']} tets: softjax {cant['softjax_s']:.2f} s (cold {cant['softjax_cold_s']:.2f} s), "
               f"scikit-fem {cant['skfem_s']:.2f} s -> {cant['speedup_warm']:.1f}x warm, {cant['speedup_cold']:.1f}x cold; "

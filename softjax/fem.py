@@ -107,6 +107,10 @@ def _element_hessians(xT, gT, wT, mu, lam):
 
 _tet_hessian = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, None, None))
 
+# element node counts whose kernels run as structure of arrays (P1); the others are mapped over the elements.
+# Read when a model is built (benchmarks build a model with () here for the per-element baseline).
+_SOA_NODES = (4,)
+
 
 def _tri_volume(xt):
     """Signed volume contribution (1/6) x_a . (x_b x x_c) of one oriented triangle, flat (9,) input."""
@@ -357,7 +361,7 @@ class FEModel:
         # P1: the element kernels as structure of arrays (arm_coarse on 2 cores: energy and force 1.5 vs 4.5 ms,
         # tangent 31 vs 53 ms): (Q, nodes, 3, E) gradients, (Q, E) weights, (3 nodes, E) DOFs. P2: mapped over
         # the elements.
-        soa = tets.shape[1] == 4
+        soa = tets.shape[1] in _SOA_NODES
         grads_T = jnp.asarray(np.ascontiguousarray(np.transpose(self.shape_gradients, (1, 2, 3, 0))))
         wdet_T = jnp.asarray(np.ascontiguousarray(self.quadrature_weights.T))
         tet_dofs_T = jnp.asarray(np.ascontiguousarray(tet_dofs.T))
