@@ -75,8 +75,8 @@ def _element_energies(xT, gT, wT, mu, lam):
 
     xT (3 nodes, E): element node positions, node-major rows; gT (Q, nodes, 3, E): dN_a/dX_j at the quadrature
     points; wT (Q, E): weights w_q |J_q|. Every scalar of F, J and Psi is one E-vector, so XLA's elementwise
-    loops vectorize over the elements (on CPU ~3x faster for the force and the element Hessians than
-    :func:`_element_energy` mapped over (E, 3, 3) blocks). The rows come from ``lax.split``, whose transpose is
+    loops vectorize over the elements (arm_coarse on 2 cores: the element forces ~3x, the element Hessians ~2x
+    faster than :func:`_element_energy` mapped over (E, 3, 3) blocks). The rows come from ``lax.split``, whose transpose is
     one concatenate (slices would transpose into one zero-padded array per row). Positions relative to the
     first node, as in :func:`_element_energy`. Used for P1: for P2 (10 nodes x 4 points) the unrolled
     expressions no longer fuse, and the mapped form is faster (arm_coarse: element Hessians 0.4 s vs 2.0 s)."""
