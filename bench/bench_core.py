@@ -25,7 +25,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import softjax as sj  # noqa: E402
-from softjax.fem import _element_hessians, _tet_hessian, lame  # noqa: E402
+from softjax import fem  # noqa: E402
 from softjax.linalg import SparseSolver  # noqa: E402
 
 
@@ -71,18 +71,11 @@ def bench_arm(mesh: str, repeat: int, element: str = "P1", pressure_gain: float 
     u = jnp.asarray(sj.solve_equilibrium(model).u)
     res["first_equilibrium_s"] = time.perf_counter() - t
     cells = model.mesh.element_nodes
-    mu, lam = lame(mat.young_modulus, mat.poisson_ratio)
-    xe = model.positions_flat(u)[jnp.asarray((3 * cells[:, :, None] + np.arange(3)).reshape(len(cells), -1))]
-    grads, wdet = jnp.asarray(model.shape_gradients), jnp.asarray(model.quadrature_weights)
-    if cells.shape[1] == 4:  # P1's kernel: structure of arrays, (3 nodes, E) positions
-        xe, grads, wdet = xe.T, jnp.transpose(grads, (1, 2, 3, 0)), wdet.T
-        hess = jax.jit(lambda x: _element_hessians(x, grads, wdet, mu, lam))
-    else:
-        hess = jax.jit(lambda x: _tet_hessian(x, grads, wdet, mu, lam))
-    hess(xe).block_until_ready()
+    hess = lambda: model.element_hessians(u, mat)  # noqa: E731 - the model's own kernel (P1 or P2 layout)
+    hess().block_until_ready()
     res["force_s"] = median_time(lambda: model.residual(u, mat, z, g), repeat)
-    res["element_hessians_s"] = median_time(lambda: hess(xe), repeat)
-    he = hess(xe).reshape(-1)
+    res["element_hessians_s"] = median_time(hess, repeat)
+    he = hess().reshape(-1)
     scatter = jnp.asarray(model.pattern.tet_scatter)
     nnz = model.pattern.nnz
     assemble = jax.jit(lambda v: jax.ops.segment_sum(v, scatter, num_segments=nnz + 1)[:nnz])
@@ -115,9 +108,7 @@ def bench_arm(mesh: str, repeat: int, element: str = "P1", pressure_gain: float 
         its = eq.iterations
     res["equilibrium_gravity_s"] = statistics.median(ts)
     res["equilibrium_gravity_iterations"] = its
-    if cells.shape[1] == 4:  # baseline in the same run: P1 with the per-element (vmap) kernels, same mesh and state
-        from softjax import fem
-
+    if cells.shape[1] in fem._SOA_NODES:  # baseline in the same run: P1 with the per-element (vmap) kernels, same mesh and state
         fem._SOA_NODES, keep = (), fem._SOA_NODES
         try:
             base = sj.FEModel.from_robot(robot)

@@ -361,10 +361,23 @@ class FEModel:
         # P1: the element kernels as structure of arrays (arm_coarse on 2 cores: energy and force 1.5 vs 4.5 ms,
         # tangent 31 vs 53 ms): (Q, nodes, 3, E) gradients, (Q, E) weights, (3 nodes, E) DOFs. P2: mapped over
         # the elements.
-        soa = tets.shape[1] in _SOA_NODES
-        grads_T = jnp.asarray(np.ascontiguousarray(np.transpose(self.shape_gradients, (1, 2, 3, 0))))
-        wdet_T = jnp.asarray(np.ascontiguousarray(self.quadrature_weights.T))
-        tet_dofs_T = jnp.asarray(np.ascontiguousarray(tet_dofs.T))
+        if tets.shape[1] in _SOA_NODES:
+            grads_T = jnp.asarray(np.ascontiguousarray(np.transpose(self.shape_gradients, (1, 2, 3, 0))))
+            wdet_T = jnp.asarray(np.ascontiguousarray(self.quadrature_weights.T))
+            tet_dofs_T = jnp.asarray(np.ascontiguousarray(tet_dofs.T))
+
+            def element_energies(u, mu, lam):
+                return _element_energies(positions_flat(u)[tet_dofs_T], grads_T, wdet_T, mu, lam)
+
+            def element_hessians(u, mu, lam):
+                return _element_hessians(positions_flat(u)[tet_dofs_T], grads_T, wdet_T, mu, lam)
+        else:
+            def element_energies(u, mu, lam):
+                return jax.vmap(_element_energy, in_axes=(0, 0, 0, None, None))(positions_flat(u)[tet_dofs_j], grads,
+                                                                                wdet, mu, lam)
+
+            def element_hessians(u, mu, lam):
+                return _tet_hessian(positions_flat(u)[tet_dofs_j], grads, wdet, mu, lam)
         owner = jnp.asarray(self._tri_owner)
         gains = jnp.asarray(self.cavity_gains)
         node_vol = jnp.asarray(self._node_volume)
@@ -383,11 +396,7 @@ class FEModel:
             return X_full.at[free].add(u)
 
         def internal_energy(u, material):
-            mu, lam = lame(material.young_modulus, material.poisson_ratio)
-            if soa:
-                return jnp.sum(_element_energies(positions_flat(u)[tet_dofs_T], grads_T, wdet_T, mu, lam))
-            xe = positions_flat(u)[tet_dofs_j]
-            return jnp.sum(jax.vmap(_element_energy, in_axes=(0, 0, 0, None, None))(xe, grads, wdet, mu, lam))
+            return jnp.sum(element_energies(u, *lame(material.young_modulus, material.poisson_ratio)))
 
         def gravity_force(material, g):
             f = (material.density * node_vol[:, None] * jnp.asarray(g)[None, :]).reshape(-1)
@@ -416,10 +425,7 @@ class FEModel:
 
         def _hess_values(u, material, z, project):
             mu, lam = lame(material.young_modulus, material.poisson_ratio)
-            if soa:
-                he = _element_hessians(positions_flat(u)[tet_dofs_T], grads_T, wdet_T, mu, lam)
-            else:
-                he = _tet_hessian(positions_flat(u)[tet_dofs_j], grads, wdet, mu, lam)
+            he = element_hessians(u, mu, lam)
             if project:
                 he = _project_psd(he)
             vals = [he.reshape(-1)]
@@ -473,6 +479,9 @@ class FEModel:
         self.cavity_volumes = jax.jit(cavity_volumes)
         self.actuation_matrix = jax.jit(actuation_matrix)
         self.tangent_values = jax.jit(tangent_values)
+        # (E, 3 nodes, 3 nodes) elastic element Hessians at u, before assembly (the kernel K is made of)
+        self.element_hessians = jax.jit(lambda u, material: element_hessians(
+            u, *lame(material.young_modulus, material.poisson_ratio)))
         self.projected_tangent_values = jax.jit(projected_tangent_values)
         self.mass_values = jax.jit(mass_values)
         self.element_jacobians = jax.jit(element_jacobians)  # det F at every quadrature point, (E Q,)
