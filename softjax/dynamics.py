@@ -250,13 +250,48 @@ def _sensitivity_functions(model: FEModel):
     return fns
 
 
+class _Anderson:
+    """Anderson acceleration (type II, memory m) of the modified-Newton fixed point a <- a + f(a), f = -S^-1 R(a):
+    the next correction f - (dA + dF) gamma with gamma the least-squares fit of f by the last m differences dF of f
+    (normal equations, m x m; Walker & Ni, SIAM J. Numer. Anal. 49, 2011). For a linear residual it is GMRES on the
+    preconditioned system; here it removes the slow error modes a stale iteration matrix S leaves."""
+
+    def __init__(self, n: int, m: int):
+        self.m, self.dA, self.dF = m, np.empty((n, m)), np.empty((n, m))
+        self.reset()
+
+    def reset(self) -> None:
+        self.count, self.prev = 0, None
+
+    def correction(self, a, f):
+        if self.m == 0:
+            return f
+        prev, self.prev = self.prev, (a, f)
+        if prev is None:
+            return f
+        j = self.count % self.m
+        self.dA[:, j] = a - prev[0]
+        self.dF[:, j] = f - prev[1]
+        self.count += 1
+        c = min(self.count, self.m)
+        dF = self.dF[:, :c]
+        G = dF.T @ dF
+        G[np.diag_indices(c)] += 1e-14 * np.trace(G) + 1e-300
+        gamma = np.linalg.solve(G, dF.T @ f)
+        return f - (self.dA[:, :c] + dF) @ gamma
+
+
 class NonlinearSimulator:
-    """Nonlinear full-order dynamics M a + D v + grad Pi(u; z(t), g) = 0 (eq. 1) with Rayleigh D = aM + bK0."""
+    """Nonlinear full-order dynamics M a + D v + grad Pi(u; z(t), g) = 0 (eq. 1) with Rayleigh D = aM + bK0.
+
+    Each step solves for the end acceleration by modified Newton (the iteration matrix S = M + c_d D + c_k K kept
+    factorized over many steps, refreshed when the iterations slow down) with Anderson acceleration of memory
+    ``anderson_memory`` (0: plain modified Newton), to relative residual ``rtol``."""
 
     def __init__(self, model: FEModel, dt: float, integrator: str = "trapezoidal", *, material: Material | None = None,
                  alpha: float | None = None, beta: float | None = None, gravity=None, reference_u=None,
                  reference_z=None, rtol: float = 1e-5, utol: float | None = None, max_iter: int = 25,
-                 solver: str = "auto"):
+                 solver: str = "auto", anderson_memory: int = 3):
         robot = model.robot
         if material is None:
             if robot is None:
@@ -288,7 +323,15 @@ class NonlinearSimulator:
         self._Mg = (self.M + self._c_d * self.D).tocsr()  # M a1 + D v1 = Mg a1 + D vs: one SpMV per iteration
         self.S = self._solver.factorize((self.M + self._c_d * self.D + self._c_k * self.K0).tocsc())
         self.residual_log = None  # set to a list to record (step, iteration, ||R||)
-        self._refac_iters, self._refac_gap = 6, 5  # refresh S after a step needing >= 6 its, at most every 5 steps
+        # refresh S at a step's converged state when the step needed >= max(6, the fewest since S was last
+        # refreshed + 3) iterations, at most every 5 steps (a refactorization costs ~18 iterations on arm_coarse)
+        self._refac_iters, self._refac_excess, self._refac_gap = 6, 3, 5
+        if int(anderson_memory) != anderson_memory or anderson_memory < 0:
+            raise SoftjaxError(f"anderson_memory must be a non-negative integer, got {anderson_memory!r}")
+        self._anderson = _Anderson(model.n, int(anderson_memory))
+        # an accelerated correction must at least halve the residual, else the plain one is taken and the step goes
+        # on as plain modified Newton (0.8 let one hard step on arm_coarse settle 3.5 mm from the tight solution)
+        self._anderson_reject = 0.5
         self._fg = -np.asarray(model.gravity_force(material, self.g))
         self.f_scale = float(np.linalg.norm(self._fg)) or 1.0
         self._own_reference, self._zr = reference_u_given is False, zr
@@ -331,6 +374,10 @@ class NonlinearSimulator:
         da = None
         Dvs = self.D @ vs
         rn, scale, it = np.inf, 1.0, 0
+        aa = self._anderson
+        aa.reset()
+        accelerated = plain_only = False  # whether the last correction was Anderson's; whether Anderson is off
+        plain = f = None  # the plain modified-Newton iterate and correction beside an accelerated one
         for it in range(1, self.max_iter + 1):
             u1, v1 = scheme.correct(h, us, vs, a1)
             r_static, ok = self._residual_ok(u1, z1)
@@ -349,24 +396,34 @@ class NonlinearSimulator:
             scale = max(self.f_scale, float(np.linalg.norm(R - r_static)), float(np.linalg.norm(r_static - self._fg)))
             if not (ok and np.isfinite(rn)):
                 break  # inverted element (even after halving the correction) or non-finite residual
-            if rn <= self.rtol * scale or (rn <= 1e3 * self.rtol * scale and rn > 0.5 * last):
+            stalled = rn > 0.5 * last
+            if rn <= self.rtol * scale or (stalled and not accelerated and rn <= 1e3 * self.rtol * scale):
                 converged = True  # converged, or stalled at the round-off floor just above rtol
                 break
+            if accelerated and rn > self._anderson_reject * last:
+                # Anderson's step did not halve the residual: take the plain correction instead, and plain
+                # modified Newton for the rest of this step (a hard step: the iteration matrix far from the tangent)
+                a1, da, accelerated, plain_only = plain, f, False, True
+                continue
             # a refactorization costs ~30 modified-Newton iterations: only when contraction is poor
             if allow_refresh and mats is None and it > 1 and (rn > 0.7 * last or it >= 10) and not refreshed:
                 self._refactor(u1, z1)  # slow contraction: refresh the iteration matrix here
                 Mg, S = self._Mg, self.S
                 refacs += 1
                 refreshed = True
+                aa.reset()  # a new fixed-point map: Anderson's history restarts
             last = rn
-            da = -S.solve(R)
-            a1 = a1 + da
-            if ck * float(np.max(np.abs(da))) <= self.utol and rn <= 1e3 * self.rtol * scale:
+            f = -S.solve(R)  # the modified-Newton correction
+            if ck * float(np.max(np.abs(f))) <= self.utol and rn <= 1e3 * self.rtol * scale:
                 # the displacement correction is below utol: accept the corrected state without another
                 # residual evaluation (the residual it came from was already within 1e3 rtol)
+                a1 = a1 + f
                 u1, v1 = scheme.correct(h, us, vs, a1)
                 converged = True
                 break
+            da = f if plain_only else aa.correction(a1, f)
+            accelerated, plain = da is not f, a1 + f
+            a1 = a1 + da
         cause = ""
         if not converged:
             jmin = float(np.min(np.asarray(model.element_jacobians(jnp.asarray(us + ck * a1)))))
@@ -539,6 +596,7 @@ class NonlinearSimulator:
             self._Ss = self.S
         iters = np.zeros(nsteps + 1, dtype=np.int32)
         keep, refac, since_refac = [], 0, 0
+        fewest = None  # the fewest iterations of a step since the iteration matrix was last refreshed
         bar = _progress(nsteps, progress, "nonlinear")
         retries = 0
         for k in range(1, nsteps + 1):
@@ -588,7 +646,13 @@ class NonlinearSimulator:
                 dY[k] = np.asarray(self._marker_jvp(jnp.asarray(u1), jnp.asarray(sens[0])))
             u, v, a = u1, v1, a1
             since_refac += 1
-            if it >= self._refac_iters and since_refac >= self._refac_gap and not refreshed:
+            if refreshed or r_refac:
+                fewest = None
+            else:
+                fewest = it if fewest is None else min(fewest, it)
+            if (fewest is not None and it >= max(self._refac_iters, fewest + self._refac_excess)
+                    and since_refac >= self._refac_gap):
+                fewest = None
                 # slow contraction (the configuration moved away from the factorized one): refresh the
                 # iteration matrix at the converged state for the following steps
                 self._refactor(u, z1)

@@ -143,6 +143,32 @@ def test_fast_paths_match_reference(arm_model, arm_gravity):
     assert dflt.newton_iterations[1:].mean() < tight.newton_iterations[1:].mean()
 
 
+def test_anderson_acceleration_keeps_the_solution_and_saves_refactorizations(arm_model, arm_gravity):
+    """Anderson-accelerated modified Newton (the default) and the plain one reach the same steps: both within 10 um of
+    a tight residual-only run through a 69 mm curl at 10 ms (two cavities ramped to max_pressure in 50 ms, the
+    hardest steps on the ramp's end), the accelerated one with fewer iterations + refactorizations (~18 iterations
+    each)."""
+    model = arm_model
+    pmax = model.robot.max_pressures
+    p = {n: [0.0, 0.0] for n in model.cavity_names}
+    for c in (0, 4):
+        p[model.cavity_names[c]] = [0.0, pmax[c]]
+    sched = PressureSchedule.from_dict([0.0, 0.05], p, model.cavity_names)
+    runs = {m: NonlinearSimulator(model, 0.01, reference_u=arm_gravity.u, anderson_memory=m).run(sched, 0.3,
+                                                                                                 u0=arm_gravity.u)
+            for m in (0, 3)}
+    tight = NonlinearSimulator(model, 0.01, reference_u=arm_gravity.u, rtol=1e-9, utol=0.0,
+                               anderson_memory=0).run(sched, 0.3, u0=arm_gravity.u)
+    assert np.abs(tight.markers - tight.markers[0]).max() > 0.05  # the large-motion regime
+    cost = {}
+    for m, tr in runs.items():
+        assert np.abs(tr.markers - tight.markers).max() < 1e-5, m  # measured: plain 7.3 um, accelerated 0.5 um
+        cost[m] = tr.newton_iterations[1:].sum() + 18 * tr.refactorizations
+    assert cost[3] < cost[0]
+    with pytest.raises(sj.SoftjaxError, match="anderson_memory"):
+        NonlinearSimulator(model, 0.01, reference_u=arm_gravity.u, anderson_memory=-1)
+
+
 def test_schedule_errors_and_clipping(tmp_path):
     names = ["a", "b"]
     with pytest.raises(ScheduleError, match="NaN"):
