@@ -285,13 +285,16 @@ class NonlinearSimulator:
     """Nonlinear full-order dynamics M a + D v + grad Pi(u; z(t), g) = 0 (eq. 1) with Rayleigh D = aM + bK0.
 
     Each step solves for the end acceleration by modified Newton (the iteration matrix S = M + c_d D + c_k K kept
-    factorized over many steps, refreshed when the iterations slow down) with Anderson acceleration of memory
-    ``anderson_memory`` (0: plain modified Newton), to relative residual ``rtol``."""
+    factorized over many steps, refreshed when the iterations slow down), to relative residual ``rtol``.
+    ``anderson_memory`` > 0 (e.g. 3): Anderson acceleration of that memory, with a later refresh: 1.3x faster at
+    10 ms steps on arm_coarse's large motions, no faster at 2.5 ms; opt-in, because it moves each step's solution
+    within the tolerance in a less smooth way in the parameters (``softjax reproduce``'s corrected fit then did not
+    converge in its 15 rounds). The default 0 is plain modified Newton."""
 
     def __init__(self, model: FEModel, dt: float, integrator: str = "trapezoidal", *, material: Material | None = None,
                  alpha: float | None = None, beta: float | None = None, gravity=None, reference_u=None,
                  reference_z=None, rtol: float = 1e-5, utol: float | None = None, max_iter: int = 25,
-                 solver: str = "auto", anderson_memory: int = 3):
+                 solver: str = "auto", anderson_memory: int = 0):
         robot = model.robot
         if material is None:
             if robot is None:
@@ -324,8 +327,9 @@ class NonlinearSimulator:
         self.S = self._solver.factorize((self.M + self._c_d * self.D + self._c_k * self.K0).tocsc())
         self.residual_log = None  # set to a list to record (step, iteration, ||R||)
         # refresh S at a step's converged state when the step needed >= max(6, the fewest since S was last
-        # refreshed + 3) iterations, at most every 5 steps (a refactorization costs ~18 iterations on arm_coarse)
-        self._refac_iters, self._refac_excess, self._refac_gap = 6, 3, 5
+        # refreshed + excess) iterations, at most every 5 steps (a refactorization costs ~18 iterations on
+        # arm_coarse); excess 3 with Anderson acceleration, 0 (>= 6) without
+        self._refac_iters, self._refac_excess, self._refac_gap = 6, (3 if anderson_memory else 0), 5
         if int(anderson_memory) != anderson_memory or anderson_memory < 0:
             raise SoftjaxError(f"anderson_memory must be a non-negative integer, got {anderson_memory!r}")
         self._anderson = _Anderson(model.n, int(anderson_memory))

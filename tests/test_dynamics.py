@@ -144,10 +144,10 @@ def test_fast_paths_match_reference(arm_model, arm_gravity):
 
 
 def test_anderson_acceleration_keeps_the_solution_and_saves_refactorizations(arm_model, arm_gravity):
-    """Anderson-accelerated modified Newton (the default) and the plain one reach the same steps: both within 10 um of
-    a tight residual-only run through a 69 mm curl at 10 ms (two cavities ramped to max_pressure in 50 ms, the
-    hardest steps on the ramp's end), the accelerated one with fewer iterations + refactorizations (~18 iterations
-    each)."""
+    """Anderson-accelerated modified Newton (anderson_memory=3) and the plain one (the default) reach the same
+    steps: both within 10 um of a tight residual-only run through a 69 mm curl at 10 ms (two cavities ramped to
+    max_pressure in 50 ms, the hardest steps on the ramp's end), the accelerated one with fewer iterations +
+    refactorizations (~18 iterations each)."""
     model = arm_model
     pmax = model.robot.max_pressures
     p = {n: [0.0, 0.0] for n in model.cavity_names}
