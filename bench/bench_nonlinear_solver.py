@@ -1,6 +1,6 @@
-"""The nonlinear simulator's step solver: Anderson-accelerated modified Newton with the relative refresh rule (the
-default) vs plain modified Newton with the fixed rule (a refresh after any step needing >= 6 iterations; the solver
-before stop 34), alternating in one process (this VM's speed drifts 1.5-2x within minutes).
+"""The nonlinear simulator's step solver: Anderson-accelerated modified Newton with the relative refresh rule
+(opt-in, ``anderson_memory=3``) vs plain modified Newton with the fixed rule (a refresh after any step needing >= 6
+iterations; the default), alternating in one process (this VM's speed drifts 1.5-2x within minutes).
 
     python bench/bench_nonlinear_solver.py [--mesh coarse] [--repeat 2] [--schedule CSV] [--out FILE.json]
 
