@@ -330,7 +330,8 @@ class NonlinearSimulator:
         # refreshed + excess) iterations, at most every 5 steps (a refactorization costs ~18 iterations on
         # arm_coarse); excess 3 with Anderson acceleration, 0 (>= 6) without
         self._refac_iters, self._refac_excess, self._refac_gap = 6, (3 if anderson_memory else 0), 5
-        if int(anderson_memory) != anderson_memory or anderson_memory < 0:
+        if (not isinstance(anderson_memory, (int, np.integer)) or isinstance(anderson_memory, bool)
+                or anderson_memory < 0):
             raise SoftjaxError(f"anderson_memory must be a non-negative integer, got {anderson_memory!r}")
         self._anderson = _Anderson(model.n, int(anderson_memory))
         # an accelerated correction must at least halve the residual, else the plain one is taken and the step goes
@@ -409,7 +410,7 @@ class NonlinearSimulator:
                 # modified Newton for the rest of this step (a hard step: the iteration matrix far from the tangent)
                 a1, da, accelerated, plain_only = plain, f, False, True
                 continue
-            # a refactorization costs ~30 modified-Newton iterations: only when contraction is poor
+            # a refactorization costs ~18 modified-Newton iterations on arm_coarse: only when contraction is poor
             if allow_refresh and mats is None and it > 1 and (rn > 0.7 * last or it >= 10) and not refreshed:
                 self._refactor(u1, z1)  # slow contraction: refresh the iteration matrix here
                 Mg, S = self._Mg, self.S
@@ -426,7 +427,8 @@ class NonlinearSimulator:
                 converged = True
                 break
             da = f if plain_only else aa.correction(a1, f)
-            accelerated, plain = da is not f, a1 + f
+            accelerated = da is not f
+            plain = a1 + f if accelerated else None  # the fallback if the accelerated iterate does not halve R
             a1 = a1 + da
         cause = ""
         if not converged:

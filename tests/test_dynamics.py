@@ -165,8 +165,9 @@ def test_anderson_acceleration_keeps_the_solution_and_saves_refactorizations(arm
         assert np.abs(tr.markers - tight.markers).max() < 1e-5, m  # measured: plain 7.3 um, accelerated 0.5 um
         cost[m] = tr.newton_iterations[1:].sum() + 18 * tr.refactorizations
     assert cost[3] < cost[0]
-    with pytest.raises(sj.SoftjaxError, match="anderson_memory"):
-        NonlinearSimulator(model, 0.01, reference_u=arm_gravity.u, anderson_memory=-1)
+    for bad in (-1, 2.5, "3"):
+        with pytest.raises(sj.SoftjaxError, match="anderson_memory"):
+            NonlinearSimulator(model, 0.01, reference_u=arm_gravity.u, anderson_memory=bad)
 
 
 def test_schedule_errors_and_clipping(tmp_path):
