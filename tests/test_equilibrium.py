@@ -85,6 +85,30 @@ def test_factorization_falls_back_to_lu_on_indefinite_matrix():
     np.testing.assert_allclose(A @ f.solve(np.ones(3)), np.ones(3))
 
 
+def test_factor_registry_is_bounded_by_memory_and_recomputes_evicted_factorizations():
+    """The host-side factorization cache keeps 16 factorizations (128 value arrays) of a small model, and fewer of
+    a large one (bounded by bytes); an evicted factorization is recomputed from its kept values, an expired token
+    fails loudly."""
+    from softjax.errors import SoftjaxError
+    from softjax.linalg._callbacks import FactorRegistry
+
+    _, _, model = cantilever(6, 3, 3)
+    K0 = np.asarray(model.tangent_values(jnp.zeros(model.n), MAT, jnp.zeros(model.m)))
+    big = FactorRegistry(model.pattern)
+    assert (big.capacity, big.data_capacity) == (16, 128)
+    vb = 8 * model.pattern.nnz
+    reg = FactorRegistry(model.pattern, memory=4 * vb)  # room for 4 value arrays, less than one factorization
+    assert (reg.capacity, reg.data_capacity) == (2, 4)
+    toks = [int(reg.factorize(K0 * (1.0 + k))) for k in range(5)]
+    assert len(reg._factors) == 2 and len(reg._data) == 4 and reg.factorizations == 5
+    b = np.linspace(1.0, 2.0, model.n)
+    x = reg.solve(toks[1], b)  # evicted factorization, kept values: recomputed
+    assert reg.factorizations == 6 and len(reg._factors) == 2
+    np.testing.assert_allclose(model.pattern.symmetric_csc(K0 * 2.0) @ x, b, rtol=1e-8)
+    with pytest.raises(SoftjaxError, match="unknown or expired"):
+        reg.solve(toks[0], b)
+
+
 def test_newton_survives_indefinite_tangent():
     """A start far from equilibrium (compressed column) has an indefinite tangent: Newton must not fail."""
     mesh, fixed, model = cantilever(11, 3, 3)

@@ -28,11 +28,21 @@ class FactorRegistry:
 
     Keeps the ``capacity`` most recently used factorizations; the matrix values of up to 8x as many tokens
     are kept so that an evicted factorization (e.g. the forward pass's, needed again by the backward pass
-    after many other solves) is recomputed instead of failing.
+    after many other solves) is recomputed instead of failing. Both are also bounded by ``memory`` (bytes, default
+    2 GiB each): a factorization is counted as ``FACTOR_BYTES_PER_VALUE_BYTE`` x its matrix values' bytes, so large
+    models keep fewer (P2 arm_coarse: 11 factorizations and 55 value arrays; with 16 and 128 a small-motion fit on it grew
+    past 9.5 GB, one on a 180k-DOF P2 mesh past 20 GB; the P1 arms keep 16 and 128).
     """
 
-    def __init__(self, pattern, solver="auto", capacity=16):
-        self.pattern, self.capacity = pattern, capacity
+    # a CHOLMOD factorization's memory over its matrix values' bytes, measured as the RSS growth per cached
+    # factorization (values + factor): P2 arm_coarse 0.20 GB per 39 MB of values, P1 arm_paper 60 MB per 10.6 MB
+    FACTOR_BYTES_PER_VALUE_BYTE = 5.0
+
+    def __init__(self, pattern, solver="auto", capacity=16, memory: float = 2 * 2**30):
+        value_bytes = 8 * max(int(pattern.nnz), 1)
+        self.pattern = pattern
+        self.capacity = max(2, min(int(capacity), int(memory // (self.FACTOR_BYTES_PER_VALUE_BYTE * value_bytes))))
+        self.data_capacity = max(2 * self.capacity, min(8 * self.capacity, int(memory // value_bytes)))
         self.solver = as_solver(solver)
         self._factors: dict[int, object] = {}
         self._data: dict[int, tuple] = {}
@@ -69,7 +79,7 @@ class FactorRegistry:
                     return np.int32(tok)
             tok = next(self._counter)
             self._data[tok] = (key, data)
-            while len(self._data) > 8 * self.capacity:
+            while len(self._data) > self.data_capacity:
                 old = next(iter(self._data))
                 self._data.pop(old)
                 self._factors.pop(old, None)
