@@ -30,12 +30,12 @@ class FactorRegistry:
     are kept so that an evicted factorization (e.g. the forward pass's, needed again by the backward pass
     after many other solves) is recomputed instead of failing. Both are also bounded by ``memory`` (bytes, default
     2 GiB each): a factorization is counted as ``FACTOR_BYTES_PER_VALUE_BYTE`` x its matrix values' bytes, so large
-    models keep fewer (P2 arm_coarse: 11 factorizations and 55 value arrays; with 16 and 128 a small-motion fit on it grew
-    past 9.5 GB, one on a 180k-DOF P2 mesh past 20 GB; the P1 arms keep 16 and 128).
+    models keep fewer (P2 arm_coarse: 11 factorizations and 55 value arrays, where 16 and 128 could hold ~8 GB; the P1
+    arms keep 16 and 128).
     """
 
-    # a CHOLMOD factorization's memory over its matrix values' bytes, measured as the RSS growth per cached
-    # factorization (values + factor): P2 arm_coarse 0.20 GB per 39 MB of values, P1 arm_paper 60 MB per 10.6 MB
+    # a CHOLMOD factorization's memory over its matrix values' bytes: the RSS growth per cached factorization less
+    # its kept values, P2 arm_coarse 0.16 GB per 39 MB of values (4.1x), P1 arm_paper 50 MB per 10.6 MB (4.7x)
     FACTOR_BYTES_PER_VALUE_BYTE = 5.0
 
     def __init__(self, pattern, solver="auto", capacity=16, memory: float = 2 * 2**30):
