@@ -20,11 +20,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 
+import softjax as sj  # noqa: E402,I001  (before jax: softjax's default for closed-over arrays)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import softjax as sj  # noqa: E402
 from softjax import fem  # noqa: E402
 from softjax.linalg import SparseSolver  # noqa: E402
 

@@ -6,15 +6,21 @@ rollouts), reduction (snapshots eq. 13, POD eqs. 14-16, reduced model eq. 12), c
 full-order certificate, eqs. 17-21; experiments and Table I metrics) and, lazily from the top-level
 ``identification`` package, the fit of E, alpha, beta from motion capture.
 
-Global JAX settings: ``import softjax`` turns on float64 (``jax_enable_x64``: the FEM needs it) and nothing else;
-several CPU devices for sharded snapshot jobs are set up by an explicit :func:`configure` call (or the environment).
-OpenBLAS threads default to 1 (threaded OpenBLAS was 100-1000x slower on small shared VMs); override with
-OPENBLAS_NUM_THREADS before the import.
+Global JAX settings: ``import softjax`` turns on float64 (``jax_enable_x64``: the FEM needs it) and, when JAX is
+not imported yet, defaults ``JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS`` to true (JAX's announced future handling of
+closed-over arrays: the mesh arrays are passed to each compiled program as arguments instead of being copied into
+it; on P2 meshes this is GBs, see docs/mesh_convergence.md); nothing else. Set the variable to false before the import
+to keep JAX's present default. Several CPU devices for sharded snapshot jobs are set up by an explicit
+:func:`configure` call (or the environment). OpenBLAS threads default to 1 (threaded OpenBLAS was 100-1000x slower
+on small shared VMs); override with OPENBLAS_NUM_THREADS before the import.
 """
 
 import os as _os
+import sys as _sys
 
 _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+if "jax" not in _sys.modules:  # read once, when JAX is imported
+    _os.environ.setdefault("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "true")
 
 import jax as _jax  # noqa: E402
 

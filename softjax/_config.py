@@ -29,7 +29,8 @@ def configure(host_devices: int | None = None) -> int:
     XLA:CPU's worker pool is enlarged to N + 1 (``PJRT_NPROC``, unless set): host callbacks of all devices at once
     would otherwise deadlock. Returns N. An error if JAX has already started with other settings.
 
-    softjax changes no other JAX setting, except float64 (``jax_enable_x64``), which ``import softjax`` turns on.
+    softjax changes no other JAX setting, except float64 (``jax_enable_x64``), which ``import softjax`` turns on, and
+    ``JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS``, which it defaults to true when it is imported before JAX.
     """
     if host_devices is None:
         m = _FLAG.search(os.environ.get("XLA_FLAGS", ""))

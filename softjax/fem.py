@@ -15,6 +15,7 @@ stiffness -z_c d^2V_c/dq^2) assembled into a CSR pattern computed once.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -106,6 +107,9 @@ def _element_hessians(xT, gT, wT, mu, lam):
 
 
 _tet_hessian = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, None, None))
+
+# a model whose captured mesh arrays exceed this warns when JAX would copy them into each compiled program
+_CAPTURED_WARN_BYTES = 100 * 2**20
 
 # element node counts whose kernels run as structure of arrays (P1); the others are mapped over the elements.
 # Read when a model is built (benchmarks build a model with () here for the per-element baseline).
@@ -311,6 +315,22 @@ class FEModel:
         self._mass_blocks = blocks
 
         self._build_jax(X, tets, tri, tet_dofs, tri_dofs)
+        captured = self.captured_bytes
+        if captured > _CAPTURED_WARN_BYTES and not jax.config.values.get("jax_use_simplified_jaxpr_constants", True):
+            warnings.warn(f"{mesh.source}: this model's compiled programs each copy {captured / 1e6:.0f} MB of mesh "
+                          "arrays as constants; set JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=true before JAX is imported "
+                          "(import softjax first does) to pass them as arguments", RuntimeWarning, stacklevel=3)
+
+    @property
+    def captured_bytes(self) -> int:
+        """Bytes of the mesh arrays the model's jitted functions close over (element DOFs, shape gradients,
+        weights, scatter indices, mass blocks). JAX passes them to each compiled program as arguments when
+        ``JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS`` is true (``import softjax`` defaults it so), else copies them into
+        every program that uses them."""
+        arrays = (self.shape_gradients, self.quadrature_weights, self._mass_blocks, self._tet_dofs_np, self._tri_dofs_np)
+        index_bytes = 4 if self.pattern.nnz < 2**31 - 1 else 8  # the scatter indices: element entries twice (mass, K)
+        scatter = 2 * self.pattern.tet_scatter.size + self.pattern.tri_scatter.size
+        return int(sum(np.asarray(a).nbytes for a in arrays) + index_bytes * scatter)
 
     @property
     def tip_index(self) -> int:
@@ -352,6 +372,7 @@ class FEModel:
 
     def _build_jax(self, X, tets, tri, tet_dofs, tri_dofs):
         n, m = self.n, self.m
+        self._tet_dofs_np, self._tri_dofs_np = tet_dofs, tri_dofs
         X_full = jnp.asarray(X.reshape(-1))
         free = jnp.asarray(self.free_dofs)
         tet_dofs_j = jnp.asarray(tet_dofs)
@@ -381,10 +402,14 @@ class FEModel:
         owner = jnp.asarray(self._tri_owner)
         gains = jnp.asarray(self.cavity_gains)
         node_vol = jnp.asarray(self._node_volume)
-        tet_scatter = jnp.asarray(self.pattern.tet_scatter)
-        tri_scatter = jnp.asarray(self.pattern.tri_scatter)
         nnz = self.pattern.nnz
         has_tri = tri.shape[0] > 0
+        # the assembly's scatter indices (int32 when they fit: half the bytes), the tangent's element and surface
+        # entries concatenated once here (in the program XLA would fold or copy 10-300 MB of indices)
+        index = np.int32 if nnz < 2**31 - 1 else np.int64
+        tet_scatter = jnp.asarray(self.pattern.tet_scatter.astype(index))
+        hess_scatter = (jnp.asarray(np.concatenate([self.pattern.tet_scatter, self.pattern.tri_scatter]).astype(index))
+                        if has_tri else tet_scatter)
         free_np = self.free_dofs
         n_el, nen = tets.shape
         mass_blocks = jnp.asarray(self._mass_blocks)
@@ -429,15 +454,13 @@ class FEModel:
             if project:
                 he = _project_psd(he)
             vals = [he.reshape(-1)]
-            idx = [tet_scatter]
             if has_tri:
                 xt = positions_flat(u)[tri_dofs_j]
                 ht = -(gains * jnp.asarray(z))[owner][:, None, None] * tri_hessian(xt)
                 if project:
                     ht = _project_psd(ht)
                 vals.append(ht.reshape(-1))
-                idx.append(tri_scatter)
-            data = jax.ops.segment_sum(jnp.concatenate(vals), jnp.concatenate(idx), num_segments=nnz + 1)
+            data = jax.ops.segment_sum(jnp.concatenate(vals), hess_scatter, num_segments=nnz + 1)
             return data[:nnz]
 
         def tangent_values(u, material, z):

@@ -1,12 +1,14 @@
-"""Shared fixtures. softjax enables x64 on import; tests also use strict dtype promotion."""
+"""Shared fixtures. softjax enables x64 on import; tests also use strict dtype promotion. softjax is imported
+before JAX, as a user's script would, so that its default for closed-over arrays (passed to compiled programs as
+arguments) is the one tested."""
 
 from pathlib import Path
+
+import softjax as sj  # noqa: I001  (before jax: see the docstring)
 
 import jax
 import numpy as np
 import pytest
-
-import softjax as sj
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")

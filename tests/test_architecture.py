@@ -22,7 +22,8 @@ def _python(code, **env_extra):
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env.pop("PJRT_NPROC", None)
     env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f)
-    env.update(env_extra)
+    for k, v in env_extra.items():  # None: unset
+        env.pop(k, None) if v is None else env.__setitem__(k, v)
     return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
 
 
@@ -36,6 +37,24 @@ def test_import_leaves_jax_configuration_alone():
                 "import os; assert 'PJRT_NPROC' not in os.environ, 'import changed the environment'\n"
                 "print('ok')")
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
+
+
+def test_import_passes_closed_over_arrays_as_arguments_when_first():
+    """``import softjax`` before JAX defaults JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS to true: a closed-over 8 MB array is
+    passed to the compiled program, not copied into it (on P2 meshes GBs); after JAX, or with the variable set,
+    nothing changes."""
+    probe = ("import jax, numpy as np\n"
+             "big = jax.numpy.asarray(np.arange(1_000_000, dtype=np.float64))\n"
+             "n = len(jax.jit(lambda x: x + big).lower(big).as_text())\n"
+             "print(jax.config.values['jax_use_simplified_jaxpr_constants'], n < 100_000)")
+    env = {"JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS": None}
+    first = _python("import softjax\n" + probe, **env)
+    assert first.returncode == 0 and first.stdout.split() == ["True", "True"], first.stderr[-2000:]
+    after = _python("import jax, os\nimport softjax\nassert not os.environ.get('JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS')\n"
+                    + probe, **env)
+    assert after.returncode == 0 and after.stdout.split() == ["False", "False"], after.stderr[-2000:]
+    kept = _python("import softjax\n" + probe, JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS="false")
+    assert kept.returncode == 0 and kept.stdout.split() == ["False", "False"], kept.stderr[-2000:]
 
 
 def test_no_jax_private_api():
