@@ -2,7 +2,7 @@
 
     python bench/bench_constants.py [--meshes coarse:P1,coarse:P2] [--repeat 2] [--json out.json]
 
-JAX <= 0.10 copies every array a jitted function closes over (the mesh's element DOFs, shape gradients, the
+JAX 0.10 copies every array a jitted function closes over (the mesh's element DOFs, shape gradients, the
 sparse pattern's scatter indices) into the compiled program as a constant, once per program; with
 ``JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=true`` (JAX's announced future default, which ``import softjax`` sets when
 JAX is not imported yet) they are passed to it as arguments instead. Each case runs in a fresh process, the two
