@@ -79,9 +79,11 @@ def main():
         res = {"model": f"arm_{Path(mesh).stem.removeprefix('arm_')} {el}", "start_over_truth": a.start, "free_dofs": model.n, "young_modulus": fit.values["young_modulus"],
                "std": fit.std.get("young_modulus"), "ratio_to_truth": fit.values["young_modulus"] / truth["young_modulus"],
                "rmse_m": fit.rmse_m, "converged": fit.converged, "iterations": fit.iterations,
-               "seconds": time.perf_counter() - t0, "recording": meta}
-        path.write_text(json.dumps(res, indent=1))
-        print(json.dumps(res), flush=True)
+               "seconds": time.perf_counter() - t0, "recording": meta,
+               # why the fit ended (a stalled line search, a round limit, a bound): its iterations and rounds
+               "history": fit.history, "rounds": fit.rounds, "at_bounds": fit.at_bounds, "timings_s": fit.timings}
+        path.write_text(json.dumps(res, indent=1, default=float))  # jax / numpy scalars in the history
+        print(json.dumps(res, default=float), flush=True)
         del model
 
 
