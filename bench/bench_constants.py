@@ -17,13 +17,15 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+from _common import vm_hwm_mb  # noqa: E402
 
 
 def child(mesh: str, element: str) -> dict:
@@ -71,7 +73,7 @@ def child(mesh: str, element: str) -> dict:
     tr = nsim.run(sched, 0.1, progress=False)
     out["dynamics_0.1s_s"] = time.perf_counter() - t
     out["tip_mm"] = float(1e3 * np.linalg.norm(np.asarray(tr.markers)[-1] - np.asarray(tr.markers)[0]))
-    out["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    out["peak_rss_gb"] = vm_hwm_mb() / 1e3
     return out
 
 

@@ -111,6 +111,11 @@ _tet_hessian = jax.vmap(jax.hessian(_element_energy), in_axes=(0, 0, 0, None, No
 # a model whose captured mesh arrays exceed this warns when JAX would copy them into each compiled program
 _CAPTURED_WARN_BYTES = 100 * 2**20
 
+def _hoists_constants() -> bool:
+    """Whether JAX passes closed-over arrays to compiled programs as arguments (JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS)."""
+    return bool(jax.config.values.get("jax_use_simplified_jaxpr_constants", True))
+
+
 # element node counts whose kernels run as structure of arrays (P1); the others are mapped over the elements.
 # Read when a model is built (benchmarks build a model with () here for the per-element baseline).
 _SOA_NODES = (4,)
@@ -316,21 +321,18 @@ class FEModel:
 
         self._build_jax(X, tets, tri, tet_dofs, tri_dofs)
         captured = self.captured_bytes
-        if captured > _CAPTURED_WARN_BYTES and not jax.config.values.get("jax_use_simplified_jaxpr_constants", True):
-            warnings.warn(f"{mesh.source}: this model's compiled programs each copy {captured / 1e6:.0f} MB of mesh "
-                          "arrays as constants; set JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=true before JAX is imported "
+        if captured > _CAPTURED_WARN_BYTES and not _hoists_constants():
+            warnings.warn(f"{mesh.source}: this model's compiled programs copy up to {captured / 1e6:.0f} MB of mesh "
+                          "arrays each as constants; set JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=true before JAX is imported "
                           "(import softjax first does) to pass them as arguments", RuntimeWarning, stacklevel=3)
 
     @property
     def captured_bytes(self) -> int:
-        """Bytes of the mesh arrays the model's jitted functions close over (element DOFs, shape gradients,
-        weights, scatter indices, mass blocks). JAX passes them to each compiled program as arguments when
-        ``JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS`` is true (``import softjax`` defaults it so), else copies them into
-        every program that uses them."""
-        arrays = (self.shape_gradients, self.quadrature_weights, self._mass_blocks, self._tet_dofs_np, self._tri_dofs_np)
-        index_bytes = 4 if self.pattern.nnz < 2**31 - 1 else 8  # the scatter indices: element entries twice (mass, K)
-        scatter = 2 * self.pattern.tet_scatter.size + self.pattern.tri_scatter.size
-        return int(sum(np.asarray(a).nbytes for a in arrays) + index_bytes * scatter)
+        """Bytes of the mesh arrays the model's jitted functions close over (as built by ``_build_jax``: element
+        DOFs, shape gradients, weights, scatter indices, mass blocks, markers). JAX passes them to each compiled
+        program as arguments when ``JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS`` is true (``import softjax`` defaults it
+        so), else copies them into every program that uses them."""
+        return int(sum(a.nbytes for a in {id(a): a for a in self._captured}.values()))
 
     @property
     def tip_index(self) -> int:
@@ -372,7 +374,6 @@ class FEModel:
 
     def _build_jax(self, X, tets, tri, tet_dofs, tri_dofs):
         n, m = self.n, self.m
-        self._tet_dofs_np, self._tri_dofs_np = tet_dofs, tri_dofs
         X_full = jnp.asarray(X.reshape(-1))
         free = jnp.asarray(self.free_dofs)
         tet_dofs_j = jnp.asarray(tet_dofs)
@@ -512,6 +513,11 @@ class FEModel:
         self.marker_positions = jax.jit(marker_positions)
         self.full_displacement = jax.jit(full_displacement)
         self._free_np = free_np
+        # every device array the functions above close over (for captured_bytes)
+        self._captured = [X_full, free, tet_dofs_j, tri_dofs_j, grads, wdet, owner, gains, node_vol, tet_scatter,
+                          hess_scatter, mass_blocks, mt, mw]
+        if tets.shape[1] in _SOA_NODES:
+            self._captured += [grads_T, wdet_T, tet_dofs_T]
 
     # ------------------------------------------------------------------ convenience (host side)
     def zero(self) -> jnp.ndarray:

@@ -198,3 +198,24 @@ def test_vectorized_element_kernels_match_the_one_element_form():
     scale = float(jnp.abs(h_ref[1:]).max())
     np.testing.assert_allclose(h_got[1:], h_ref[1:], rtol=1e-9, atol=1e-12 * scale)
     assert np.array_equal(h_got, np.swapaxes(h_got, 1, 2))  # symmetric to the bit
+
+
+def test_large_captured_mesh_arrays_warn_without_arguments_hoisting(monkeypatch):
+    """``captured_bytes`` counts the device arrays the kernels close over (at least the element DOFs, gradients and
+    scatter indices); a model above the threshold warns only when JAX would copy them into each program."""
+    import warnings
+
+    from softjax import fem
+
+    mesh = hollow_cube()
+    fixed = mesh.group_nodes("bottom")
+    model = sj.FEModel(mesh, fixed_nodes=fixed, cavities={"c": "cavity"})
+    least = model.shape_gradients.nbytes + 4 * (model.pattern.tet_scatter.size + model.pattern.tri_scatter.size)
+    assert model.captured_bytes >= least
+    monkeypatch.setattr(fem, "_CAPTURED_WARN_BYTES", 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # hoisting on (the suite imports softjax first): no warning
+        sj.FEModel(mesh, fixed_nodes=fixed, cavities={"c": "cavity"})
+    monkeypatch.setattr(fem, "_hoists_constants", lambda: False)
+    with pytest.warns(RuntimeWarning, match="JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=true"):
+        sj.FEModel(mesh, fixed_nodes=fixed, cavities={"c": "cavity"})
